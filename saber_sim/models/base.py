@@ -1,0 +1,172 @@
+"""The detector interface shared by every model, PyOD style.
+
+A detector is a function of feature tensors (``saber_sim.features``): it never imports the
+simulator. Scores are per vehicle per step; higher means more abnormal.
+
+- :meth:`Detector.window_errors`: per-step errors of a batch of windows, ``(B, T, N)``, NaN
+  where a window gives no score (absent vehicle, or a step without a prediction).
+- :meth:`Detector.score_vehicles`: the paper's offline score, the mean of those errors over
+  every window containing the step, ``(F, N)``.
+- :meth:`Detector.decision_function`: the frame score ``AS_t``, max over vehicles, ``(F,)``.
+- :meth:`Detector.causal_vehicle_scores`: the online score, the error of step t in the one
+  window that ends at t (the only window containing t that is complete at t).
+"""
+from __future__ import annotations
+
+import os
+import tempfile
+from abc import ABC, abstractmethod
+from pathlib import Path
+from typing import Any, ClassVar
+
+import numpy as np
+
+from saber_sim.features import (
+    NEIGHBOUR_RADIUS,
+    WINDOW,
+    FrameTensors,
+    WindowBatch,
+    frame_scores,
+    gather,
+    scatter_window_scores,
+    window_starts,
+)
+
+CHECKPOINT_FORMAT = "saber-sim-checkpoint-v1"
+
+
+class Detector(ABC):
+    """Base class: subclasses implement :meth:`window_errors` and, when trained, :meth:`_fit`."""
+
+    name: ClassVar[str]
+    #: false-alarm rate on normal validation frames that sets ``threshold_``
+    false_alarm_rate: float = 0.05
+
+    def __init__(self, window: int = WINDOW, radius: float = NEIGHBOUR_RADIUS, batch_size: int = 256) -> None:
+        self.window = window
+        self.radius = radius
+        self.eval_batch_size = batch_size
+        self.threshold_: float | None = None
+
+    # -- training -----------------------------------------------------------------------
+    def fit(self, train: FrameTensors, val: FrameTensors | None = None) -> Detector:
+        """Fit on normal frames, then set ``threshold_`` from the validation frames (or train)."""
+        self._fit(train, val)
+        self.set_threshold(val if val is not None else train)
+        return self
+
+    def _fit(self, train: FrameTensors, val: FrameTensors | None) -> None:
+        """Train the model; untrained detectors (CVM) keep this no-op."""
+
+    def set_threshold(self, normal: FrameTensors, false_alarm_rate: float | None = None) -> float:
+        """Set ``threshold_`` to the (1 - rate) quantile of frame scores on normal frames."""
+        rate = self.false_alarm_rate if false_alarm_rate is None else false_alarm_rate
+        if not 0.0 < rate < 1.0:
+            raise ValueError(f"false_alarm_rate must be in (0, 1), got {rate}")
+        s = self.decision_function(normal)
+        s = s[np.isfinite(s)]
+        if len(s) == 0:
+            raise ValueError("no scorable frames to set a threshold: episodes shorter than the window?")
+        self.threshold_ = float(np.quantile(s, 1.0 - rate))
+        return self.threshold_
+
+    # -- scoring ------------------------------------------------------------------------
+    @abstractmethod
+    def window_errors(self, batch: WindowBatch) -> np.ndarray:
+        """Per-step errors ``(B, T, N)``; NaN where undefined."""
+
+    def _batches(self, frames: FrameTensors, starts: np.ndarray):
+        for i in range(0, len(starts), self.eval_batch_size):
+            s = starts[i : i + self.eval_batch_size]
+            yield s, gather(frames, s, self.window, self.radius)
+
+    def score_vehicles(self, frames: FrameTensors) -> np.ndarray:
+        """Offline per-vehicle score ``(F, N)``: mean error over all windows containing the step."""
+        starts = window_starts(frames, self.window)
+        errors = np.full((len(starts), self.window, frames.n_slots), np.nan)
+        for i, (s, batch) in enumerate(self._batches(frames, starts)):
+            j = i * self.eval_batch_size
+            errors[j : j + len(s)] = self.window_errors(batch)
+        return scatter_window_scores(frames, starts, errors)
+
+    def decision_function(self, frames: FrameTensors) -> np.ndarray:
+        """Frame score ``AS_t`` ``(F,)``: max over vehicles of :meth:`score_vehicles`."""
+        return frame_scores(self.score_vehicles(frames))
+
+    def causal_vehicle_scores(self, frames: FrameTensors) -> np.ndarray:
+        """Online per-vehicle score ``(F, N)``: step t scored by the window ending at t only."""
+        starts = window_starts(frames, self.window)
+        out = np.full((len(frames), frames.n_slots), np.nan)
+        for s, batch in self._batches(frames, starts):
+            out[s + self.window - 1] = self.window_errors(batch)[:, -1]
+        return out
+
+    def predict(self, frames: FrameTensors) -> np.ndarray:
+        """Frame flags ``(F,)``: ``AS_t > threshold_`` (False where no score)."""
+        if self.threshold_ is None:
+            raise RuntimeError(f"{self.name}: threshold_ is not set; call fit() or set_threshold() first")
+        s = self.decision_function(frames)
+        return np.nan_to_num(s, nan=-np.inf) > self.threshold_
+
+    # -- persistence --------------------------------------------------------------------
+    def state(self) -> dict[str, Any]:
+        """Tensors and plain values that rebuild the fitted detector (see :meth:`from_state`)."""
+        return {}
+
+    def config_dict(self) -> dict[str, Any]:
+        return {"window": self.window, "radius": self.radius}
+
+    @classmethod
+    def from_config(cls, config: dict[str, Any]) -> Detector:
+        return cls(**config)
+
+    def load_state(self, state: dict[str, Any]) -> None:
+        """Restore what :meth:`state` returned."""
+
+    def checkpoint(self, **extra: Any) -> dict[str, Any]:
+        return {
+            "format": CHECKPOINT_FORMAT,
+            "model": self.name,
+            "config": self.config_dict(),
+            "state": self.state(),
+            "threshold": self.threshold_,
+            **extra,
+        }
+
+    def save(self, path: str | os.PathLike, **extra: Any) -> None:
+        """Write a checkpoint atomically (temp file, then rename)."""
+        save_checkpoint(self.checkpoint(**extra), path)
+
+
+def save_checkpoint(ckpt: dict[str, Any], path: str | os.PathLike) -> None:
+    """Atomic ``torch.save``: a crash leaves the old file or none, never a partial one."""
+    import torch
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    os.close(fd)
+    try:
+        torch.save(ckpt, tmp)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def load_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
+    """Load a checkpoint safely (``weights_only=True``); a clear error for anything else."""
+    import pickle
+
+    import torch
+
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no checkpoint at {path}")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except (pickle.UnpicklingError, RuntimeError, EOFError, ValueError) as err:
+        raise ValueError(f"{path} is not a saber-sim checkpoint ({type(err).__name__}: {err})") from None
+    if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
+        raise ValueError(f"{path} is not a saber-sim checkpoint (expected format {CHECKPOINT_FORMAT!r})")
+    return ckpt
