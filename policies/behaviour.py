@@ -1,0 +1,143 @@
+"""Anomaly behaviours: what an acting driver does between onset and end, and its labels.
+
+A behaviour is attached to one :class:`~policies.driver.NormalDriver` (the *acting*
+vehicle), which drives normally until ``onset`` [s] and hands control to the behaviour
+until ``onset + duration``. Writing a new one is a subclass plus registration::
+
+    @register
+    class SuddenBraking(Behaviour):
+        name = "sudden_braking"            # snake_case, unique
+        layouts = ("following", "overtake") # scene layouts it makes sense in (envs.layouts)
+
+        def control(self, driver):          # called every simulation frame while active
+            return {"steering": steer_along(driver, driver.lane), "acceleration": -6.0 * self.intensity}
+
+Hooks, all optional but ``control``: ``start``/``stop`` (once, at onset and end; e.g. to
+change IDM parameters and return ``None`` from ``control`` so the IDM keeps driving),
+``dynamics`` (replace the vehicle's state integration, e.g. a slip model), ``label``.
+``partner`` is the scene's designated neighbour (victim, leader...), or None.
+"""
+from __future__ import annotations
+
+from typing import ClassVar
+
+import numpy as np
+
+NORMAL, ABNORMAL, IGNORE = 0, 1, 2
+IGNORE_BEFORE = 0.4  # [s] the ignore band starts this long before onset
+IGNORE_AFTER = 0.6  # [s] and ends this long after it
+
+#: MAAD minor-label codes of its eleven anomaly classes; plug-ins get 11 ("else").
+MAAD_CODES: dict[str, int] = {
+    "aggressive_overtaking": 0,
+    "pushing_aside": 1,
+    "right_spreading": 2,
+    "left_spreading": 3,
+    "tailgating": 4,
+    "thwarting": 5,
+    "off_road": 6,
+    "staggering": 7,
+    "skidding": 8,
+    "wrong_way": 9,
+    "aggressive_reeving": 10,
+}
+MAAD_ELSE = 11
+
+
+class Behaviour:
+    """Base class of anomaly behaviours (see the module docstring)."""
+
+    name: ClassVar[str] = ""
+    #: scene layouts this behaviour can act in; the subject slot becomes the acting vehicle
+    layouts: ClassVar[tuple[str, ...]] = ("side_by_side", "overtake", "overtaken", "following", "opposite")
+    #: [s] range of the behaviour's duration when the scene does not fix it
+    duration_range: ClassVar[tuple[float, float]] = (2.0, 4.0)
+    #: whether the behaviour stays in control until the episode ends (e.g. wrong-way)
+    until_end: ClassVar[bool] = False
+
+    def __init__(self, intensity: float, onset: float, duration: float, rng: np.random.Generator) -> None:
+        if not 0.0 <= intensity <= 1.0:
+            raise ValueError(f"{self.name}: intensity must be in [0, 1], got {intensity}")
+        if onset < 0 or duration <= 0:
+            raise ValueError(f"{self.name}: need onset >= 0 and duration > 0, got {onset}, {duration}")
+        self.intensity = float(intensity)
+        self.onset = float(onset)
+        self.duration = float(duration)
+        self.rng = rng
+        self.partner = None
+        self._started = False
+        self._stopped = False
+
+    @property
+    def maad_code(self) -> int:
+        return MAAD_CODES.get(self.name, MAAD_ELSE)
+
+    @property
+    def end(self) -> float:
+        """[s] time at which the behaviour hands control back (inf for ``until_end``)."""
+        return np.inf if self.until_end else self.onset + self.duration
+
+    def active(self, t: float) -> bool:
+        return self.onset <= t < self.end
+
+    def ensure_started(self, driver) -> None:
+        if not self._started:
+            self._started = True
+            self.start(driver)
+
+    def ensure_stopped(self, driver) -> None:
+        if self._started and not self._stopped:
+            self._stopped = True
+            self.stop(driver)
+
+    # -- hooks ---------------------------------------------------------------------------
+    def start(self, driver) -> None:
+        """Called once at onset."""
+
+    def stop(self, driver) -> None:
+        """Called once when the behaviour ends (not for ``until_end`` behaviours)."""
+
+    def control(self, driver) -> dict | None:
+        """``{"steering": [rad], "acceleration": [m/s2]}`` this frame, or None to drive normally."""
+        raise NotImplementedError
+
+    def dynamics(self, driver, dt: float) -> bool:
+        """Integrate the driver's state over ``dt`` [s] and return True, or return False for the default."""
+        return False
+
+    def label(self, t: float) -> int:
+        """Label of the acting vehicle at time ``t`` [s]: ignore around onset, abnormal until the end."""
+        if self.onset - IGNORE_BEFORE <= t < self.onset + IGNORE_AFTER:
+            return IGNORE
+        if self.onset + IGNORE_AFTER <= t < self.end:
+            return ABNORMAL
+        return NORMAL
+
+
+REGISTRY: dict[str, type[Behaviour]] = {}
+
+
+def register(cls: type[Behaviour]) -> type[Behaviour]:
+    """Class decorator: make a behaviour available by its ``name``."""
+    if not (isinstance(cls, type) and issubclass(cls, Behaviour)):
+        raise TypeError(f"{cls!r} is not a Behaviour subclass; subclass policies.behaviour.Behaviour")
+    if not cls.name or cls.name != cls.name.lower() or " " in cls.name:
+        raise ValueError(f"{cls.__name__}.name must be a non-empty snake_case string, got {cls.name!r}")
+    if cls.name == "normal":
+        raise ValueError("'normal' is reserved for normal driving")
+    if cls.control is Behaviour.control:
+        raise TypeError(f"{cls.__name__} must implement control(driver)")
+    if not cls.layouts:
+        raise ValueError(f"{cls.__name__}.layouts must name at least one scene layout")
+    REGISTRY[cls.name] = cls
+    return cls
+
+
+def get_behaviour(name: str) -> type[Behaviour]:
+    """The registered behaviour class ``name``; a clear error lists the valid choices."""
+    import policies.anomalies  # noqa: F401  (registers the built-in behaviours)
+
+    try:
+        return REGISTRY[name]
+    except KeyError:
+        raise ValueError(f"unknown behaviour {name!r}; choose from {sorted(REGISTRY)}") from None

@@ -1,0 +1,43 @@
+"""Low-level controllers shared by the normal driver and the anomaly behaviours."""
+from __future__ import annotations
+
+import numpy as np
+from highway_env import utils
+from highway_env.road.lane import AbstractLane
+from highway_env.vehicle.kinematics import Vehicle
+
+TAU_PURSUIT = 0.1  # [s] look-ahead time of the heading reference
+KP_LATERAL = 1 / 0.6  # [1/s] lateral position gain
+KP_HEADING = 1 / 0.2  # [1/s] heading gain
+MAX_STEERING = np.pi / 3  # [rad]
+
+
+def steer_along(vehicle: Vehicle, lane: AbstractLane, lateral: float = 0.0, reverse: bool = False) -> float:
+    """Steering angle [rad] that tracks ``lane`` at lateral offset ``lateral`` [m].
+
+    ``reverse`` drives along the lane against its direction (wrong-way): the heading
+    reference is turned by pi and the lateral offset is still measured in the lane's frame.
+    A proportional lateral controller gives a lateral speed command, converted to a heading
+    reference, tracked by a proportional heading controller (as highway-env's).
+    """
+    s, r = lane.local_coordinates(vehicle.position)
+    sign = -1.0 if reverse else 1.0
+    speed = utils.not_zero(abs(vehicle.speed))
+    lane_heading = lane.heading_at(s + sign * speed * TAU_PURSUIT) + (np.pi if reverse else 0.0)
+    lateral_speed = -KP_LATERAL * (r - lateral)
+    # Seen from a car going against the lane, the lane's lateral axis points to its left.
+    heading_ref = lane_heading + sign * np.arcsin(np.clip(lateral_speed / speed, -1, 1)).clip(-np.pi / 4, np.pi / 4)
+    return steering_for_heading(vehicle, heading_ref)
+
+
+def steering_for_heading(vehicle: Vehicle, heading_ref: float) -> float:
+    """Steering angle [rad] that turns the vehicle towards ``heading_ref`` [rad]."""
+    speed = utils.not_zero(abs(vehicle.speed))
+    heading_rate = KP_HEADING * utils.wrap_to_pi(heading_ref - vehicle.heading)
+    slip = np.arcsin(np.clip(vehicle.LENGTH / 2 / speed * heading_rate, -1, 1))
+    return float(np.clip(np.arctan(2 * np.tan(slip)), -MAX_STEERING, MAX_STEERING))
+
+
+def speed_toward(vehicle: Vehicle, target_speed: float, gain: float = 1 / 0.6, limit: float = 6.0) -> float:
+    """Proportional acceleration command [m/s2] towards ``target_speed`` [m/s], bounded by ``limit``."""
+    return float(np.clip(gain * (target_speed - vehicle.speed), -limit, limit))

@@ -1,0 +1,166 @@
+"""The normal driver: IDM + MOBIL with per-driver parameters and human-like fluctuation.
+
+Every driver draws its own desired speed, time headway, jam gap, politeness and keep-right
+bias, and carries two Ornstein-Uhlenbeck processes (non-periodic, mean-reverting): one on
+its desired speed, one on its lateral position in the lane. All draws come from the
+driver's own ``numpy.random.Generator``, spawned from the episode's seeded stream.
+
+An anomaly :class:`~policies.behaviour.Behaviour` attached to a driver takes over its
+control (and optionally its dynamics) between onset and end; outside that window the
+driver drives normally.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+from highway_env.road.road import LaneIndex, Road
+from highway_env.vehicle.behavior import IDMVehicle
+from highway_env.vehicle.kinematics import Vehicle
+
+from policies.control import steer_along
+
+
+@dataclass(frozen=True)
+class DriverDistribution:
+    """Population of normal drivers: the figures behind the training distribution.
+
+    Defaults follow naturalistic highway statistics (free-flow speed spread ~10 % of the
+    mean; desired time gaps 1-2 s; lane-keeping lateral deviation SDLP ~0.2-0.3 m).
+    """
+
+    speed_mean: float = 23.0  # [m/s] desired speed mean (MAAD: <= ~5 m per 0.2 s step)
+    speed_std: float = 2.0  # [m/s] spread of desired speed between drivers
+    speed_range: tuple[float, float] = (17.0, 28.0)  # [m/s] clip of desired speed
+    headway_median: float = 1.5  # [s] desired time gap, log-normal median
+    headway_log_std: float = 0.25  # [] log-normal shape of the time gap
+    jam_gap: tuple[float, float] = (8.0, 12.0)  # [m] IDM jam distance incl. car length, uniform
+    politeness: tuple[float, float] = (0.0, 0.5)  # [] MOBIL politeness, uniform
+    keep_right: float = 0.2  # [m/s2] MOBIL bias towards the right lane
+    speed_fluctuation: float = 0.6  # [m/s] stationary std of the desired-speed OU process
+    speed_fluctuation_tau: float = 6.0  # [s] its time constant
+    lateral_fluctuation: float = 0.2  # [m] stationary std of the lateral-offset OU process
+    lateral_fluctuation_tau: float = 2.5  # [s] its time constant
+
+    def sample(self, rng: np.random.Generator) -> DriverParams:
+        lo, hi = self.speed_range
+        return DriverParams(
+            desired_speed=float(np.clip(rng.normal(self.speed_mean, self.speed_std), lo, hi)),
+            time_headway=float(self.headway_median * np.exp(rng.normal(0.0, self.headway_log_std))),
+            jam_gap=float(rng.uniform(*self.jam_gap)),
+            politeness=float(rng.uniform(*self.politeness)),
+            keep_right=self.keep_right,
+            speed_fluctuation=self.speed_fluctuation,
+            speed_fluctuation_tau=self.speed_fluctuation_tau,
+            lateral_fluctuation=self.lateral_fluctuation,
+            lateral_fluctuation_tau=self.lateral_fluctuation_tau,
+        )
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class DriverParams:
+    """One driver's parameters (see :class:`DriverDistribution` for units)."""
+
+    desired_speed: float
+    time_headway: float
+    jam_gap: float
+    politeness: float
+    keep_right: float
+    speed_fluctuation: float
+    speed_fluctuation_tau: float
+    lateral_fluctuation: float
+    lateral_fluctuation_tau: float
+
+
+class OrnsteinUhlenbeck:
+    """Mean-zero OU process with stationary std ``sigma`` and time constant ``tau`` [s], exact updates."""
+
+    def __init__(self, sigma: float, tau: float, rng: np.random.Generator) -> None:
+        self.sigma, self.tau, self.rng = sigma, tau, rng
+        self.value = float(rng.normal(0.0, sigma)) if sigma > 0 else 0.0
+
+    def step(self, dt: float) -> float:
+        if self.sigma > 0:
+            a = np.exp(-dt / self.tau)
+            self.value = a * self.value + self.sigma * np.sqrt(1 - a * a) * float(self.rng.normal())
+        return self.value
+
+
+class NormalDriver(IDMVehicle):
+    """IDM/MOBIL driver with its own parameters, fluctuations and an optional anomaly behaviour.
+
+    ``vid`` is a stable id within the episode (spawn order); ``clock`` the time since spawn [s].
+    """
+
+    def __init__(
+        self,
+        road: Road,
+        position,
+        heading: float,
+        speed: float,
+        params: DriverParams,
+        rng: np.random.Generator,
+        vid: int,
+        target_lane_index: LaneIndex | None = None,
+    ) -> None:
+        super().__init__(road, position, heading, speed, target_lane_index=target_lane_index,
+                         target_speed=params.desired_speed, timer=float(rng.uniform(0, self.LANE_CHANGE_DELAY)))
+        self.params = params
+        self.rng = rng
+        self.vid = vid
+        self.clock = 0.0
+        self.recorded = True
+        self.behaviour = None
+        self.TIME_WANTED = params.time_headway
+        self.DISTANCE_WANTED = params.jam_gap
+        self.POLITENESS = params.politeness
+        self._speed_noise = OrnsteinUhlenbeck(params.speed_fluctuation, params.speed_fluctuation_tau, rng)
+        self._lateral_noise = OrnsteinUhlenbeck(params.lateral_fluctuation, params.lateral_fluctuation_tau, rng)
+        self.lateral_offset = self._lateral_noise.value  # [m] current lane-keeping offset
+
+    def attach(self, behaviour) -> None:
+        """Give this driver an anomaly behaviour (it drives normally until onset)."""
+        self.behaviour = behaviour
+
+    @property
+    def acting(self) -> bool:
+        """Whether the attached behaviour is in control now."""
+        return self.behaviour is not None and self.behaviour.active(self.clock)
+
+    def act(self, action: dict | str | None = None) -> None:
+        if self.crashed:
+            return
+        if self.acting:
+            self.behaviour.ensure_started(self)
+            command = self.behaviour.control(self)
+            if command is not None:
+                Vehicle.act(self, command)
+                return
+        elif self.behaviour is not None:
+            self.behaviour.ensure_stopped(self)
+        self.target_speed = self.params.desired_speed + self._speed_noise.value
+        super().act()
+
+    def step(self, dt: float) -> None:
+        self.clock += dt
+        self._speed_noise.step(dt)
+        self.lateral_offset = self._lateral_noise.step(dt)
+        if self.acting and self.behaviour.dynamics(self, dt):
+            self.timer += dt
+            self.on_state_update()
+            return
+        super().step(dt)
+
+    def steering_control(self, target_lane_index: LaneIndex) -> float:
+        """Track the target lane at this driver's fluctuating lateral offset."""
+        return steer_along(self, self.road.network.get_lane(target_lane_index), self.lateral_offset)
+
+    def mobil(self, lane_index: LaneIndex) -> bool:
+        """MOBIL with a keep-right bias: moving right needs less gain, moving left more."""
+        towards_right = lane_index[2] > self.lane_index[2]
+        bias = self.params.keep_right if towards_right else -self.params.keep_right
+        self.LANE_CHANGE_MIN_ACC_GAIN = type(self).LANE_CHANGE_MIN_ACC_GAIN - bias
+        return super().mobil(lane_index)

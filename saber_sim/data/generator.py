@@ -1,0 +1,238 @@
+"""Generate a labelled dataset from a preset: seeded, parallel, atomic.
+
+Episode ``i`` draws everything (its scene, its env seed, any re-draws) from the ``i``-th
+child of ``numpy.random.SeedSequence(seed)``, so a dataset is byte-identical for the same
+seed and preset whatever the number of worker processes.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import multiprocessing as mp
+import os
+import shutil
+import tempfile
+from dataclasses import asdict, dataclass
+from importlib import metadata
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+from tqdm.auto import tqdm
+
+from envs.divided_highway import DividedHighwayEnv
+from envs.layouts import NORMAL_LAYOUTS
+from policies.behaviour import IGNORE_BEFORE, get_behaviour
+from saber_sim.data.presets import Preset
+from saber_sim.data.recorder import Recorder
+from saber_sim.data.schema import ABNORMAL, IGNORE, NORMAL
+
+SPLITS = ("train", "val", "test")
+MAX_REDRAWS = 50
+
+
+@dataclass(frozen=True)
+class EpisodeTask:
+    episode_id: int
+    split: str
+    behaviour: str  # "normal" or a behaviour name
+    seed: np.random.SeedSequence
+
+
+def episode_tasks(preset: Preset, seed: int) -> list[EpisodeTask]:
+    """Every episode of the dataset in file order: train, val, then test (normal first, then by class)."""
+    kinds = (
+        [("train", "normal")] * preset.train_episodes
+        + [("val", "normal")] * preset.val_episodes
+        + [("test", "normal")] * preset.test_normal_episodes
+        + [("test", b) for b in preset.behaviours for _ in range(preset.test_per_class)]
+    )
+    children = np.random.SeedSequence(seed).spawn(len(kinds))
+    return [EpisodeTask(i, split, b, s) for i, ((split, b), s) in enumerate(zip(kinds, children))]
+
+
+def scene_config(preset: Preset, behaviour: str, rng: np.random.Generator) -> dict:
+    """The env config of one episode: its duration and scene, drawn from the episode's stream."""
+    if behaviour == "normal":
+        return {"duration": float(rng.uniform(*preset.episode_duration)),
+                "scene": {"layout": NORMAL_LAYOUTS[int(rng.integers(len(NORMAL_LAYOUTS)))], "behaviour": None,
+                          "intensity": 0.0, "onset": 0.0, "behaviour_duration": None}}
+    cls = get_behaviour(behaviour)
+    layout = cls.layouts[int(rng.integers(len(cls.layouts)))]
+    intensity = float(rng.uniform(*preset.intensity))
+    active = float(rng.uniform(*preset.behaviour_duration))
+    tail = 0.0 if cls.until_end else float(rng.uniform(*preset.tail))
+    total = float(rng.uniform(*preset.episode_duration))
+    onset = max(preset.min_onset, total - active - tail)
+    return {"duration": onset + active + tail,
+            "scene": {"layout": layout, "behaviour": behaviour, "intensity": intensity, "onset": onset,
+                      "behaviour_duration": active}}
+
+
+def base_config(preset: Preset) -> dict:
+    return {
+        "simulation_frequency": preset.simulation_frequency,
+        "policy_frequency": preset.policy_frequency,
+        "road": asdict(preset.road),
+        "drivers": preset.drivers.to_dict(),
+        "background_vehicles": preset.background_vehicles,
+        "background_range": preset.background_range,
+        "ego": "driver",
+    }
+
+
+_ENV: DividedHighwayEnv | None = None
+
+
+def _env(preset: Preset) -> DividedHighwayEnv:
+    global _ENV
+    if _ENV is None:
+        _ENV = DividedHighwayEnv(config=base_config(preset))
+    return _ENV
+
+
+def run_episode(preset: Preset, task: EpisodeTask) -> pd.DataFrame:
+    """Simulate and record one episode, re-drawing (in its own stream) normal scenes that go wrong.
+
+    A normal scene is re-drawn if anyone crashes or leaves the paved road; an anomaly scene
+    if that happens before the ignore band around onset. An anomaly episode's recording
+    ends one step after a crash.
+    """
+    rng = np.random.default_rng(task.seed)
+    config = scene_config(preset, task.behaviour, rng)
+    env = _env(preset)
+    for _ in range(MAX_REDRAWS):
+        env_seed = int(rng.integers(2**31 - 1))
+        df = _simulate(env, preset, task, config, env_seed)
+        if df is not None:
+            return df
+    raise RuntimeError(f"episode {task.episode_id} ({task.behaviour}): no valid scene in {MAX_REDRAWS} draws")
+
+
+def _simulate(env: DividedHighwayEnv, preset: Preset, task: EpisodeTask, config: dict, env_seed: int):
+    env.reset(seed=env_seed, options={"config": {**base_config(preset), **config}})
+    road = env.road
+    rec = Recorder(road, preset.road, preset.dt, task.episode_id, preset.block)
+    n_steps = int(round(config["duration"] * preset.policy_frequency))
+    normal_until = np.inf if task.behaviour == "normal" else config["scene"]["onset"] - IGNORE_BEFORE
+    rec.record(0)
+    for t in range(1, n_steps):
+        env.advance()
+        rec.record(t)
+        vs = rec.vehicles()
+        crashed = any(v.crashed for v in vs)
+        off = not preset.road.on_paved(np.array([v.position for v in vs])).all()
+        if (crashed or off) and t * preset.dt < normal_until:
+            return None
+        if crashed:
+            env.advance()
+            rec.record(t + 1)
+            break
+    return rec.table()
+
+
+def generate_tables(preset: Preset, seed: int, workers: int = 1, progress: bool = True) -> dict[str, pd.DataFrame]:
+    """All splits as tables (no files written)."""
+    tasks = episode_tasks(preset.validate(), seed)
+    bar = tqdm(total=len(tasks), desc=f"generate {preset.id}", unit="ep", disable=not progress)
+    parts: dict[str, list[pd.DataFrame]] = {s: [] for s in SPLITS}
+    if workers <= 1:
+        results = (run_episode(preset, t) for t in tasks)
+        pool = None
+    else:
+        ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
+        pool = ctx.Pool(workers)
+        results = pool.imap(_run_star, [(preset, t) for t in tasks], chunksize=4)
+    try:
+        for task, df in zip(tasks, results):
+            parts[task.split].append(df)
+            bar.update()
+    finally:
+        bar.close()
+        if pool is not None:
+            pool.terminate()
+    return {s: pd.concat(p, ignore_index=True) if p else _empty() for s, p in parts.items()}
+
+
+def _run_star(args) -> pd.DataFrame:
+    return run_episode(*args)
+
+
+def _empty() -> pd.DataFrame:
+    from saber_sim.data.schema import empty_table
+
+    return empty_table()
+
+
+def generate(preset: Preset, seed: int, out: str | os.PathLike, workers: int = 1, overwrite: bool = False,
+             progress: bool = True) -> dict:
+    """Write ``out/{train,val,test}.parquet`` and ``out/meta.json``; returns the meta dict.
+
+    The files are written to a temporary folder beside ``out`` and moved into place at the
+    end, so an interrupted run leaves no half-written dataset.
+    """
+    out = Path(out)
+    if out.exists() and not overwrite:
+        raise FileExistsError(f"output {out} exists; pass --overwrite to replace it or choose another --out")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    if not os.access(out.parent, os.W_OK):
+        raise PermissionError(f"cannot write to {out.parent}; choose a writable --out")
+    tables = generate_tables(preset, seed, workers, progress)
+    tmp = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.tmp-"))
+    try:
+        hashes = {}
+        for split, df in tables.items():
+            path = tmp / f"{split}.parquet"
+            df.to_parquet(path, index=False, engine="pyarrow", compression="zstd")
+            hashes[f"{split}.parquet"] = hashlib.sha256(path.read_bytes()).hexdigest()
+        meta = dataset_meta(preset, seed, tables, hashes)
+        (tmp / "meta.json").write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n")
+        if out.exists():
+            shutil.rmtree(out)
+        os.replace(tmp, out)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp)
+    return meta
+
+
+def dataset_meta(preset: Preset, seed: int, tables: dict[str, pd.DataFrame], hashes: dict[str, str]) -> dict:
+    """Full generation config, versions, counts and content hash; deliberately no timestamps."""
+    counts = {}
+    for split, df in tables.items():
+        acting = df[df["behavior"] != "normal"]
+        episodes = df.groupby("episode_id")["behavior"].agg(lambda b: next((x for x in b if x != "normal"), "normal"))
+        frame_label = _frame_labels(df)
+        counts[split] = {
+            "episodes": int(df["episode_id"].nunique()),
+            "rows": int(len(df)),
+            "episodes_per_class": {k: int(v) for k, v in episodes.value_counts().sort_index().items()},
+            "frames": {name: int((frame_label == code).sum()) for name, code in
+                       (("normal", NORMAL), ("abnormal", ABNORMAL), ("ignore", IGNORE))},
+            "acting_rows": int(len(acting)),
+        }
+    return {
+        "format": "saber-sim-dataset-v1",
+        "preset": preset.id,
+        "preset_name": preset.name,
+        "preset_version": preset.version,
+        "seed": seed,
+        "config": preset.to_dict(),
+        "dt": preset.dt,
+        "counts": counts,
+        "files": hashes,
+        "content_hash": hashlib.sha256("".join(hashes[k] for k in sorted(hashes)).encode()).hexdigest(),
+        "versions": {p: _version(p) for p in ("saber-sim", "highway-env", "gymnasium", "numpy", "pandas", "pyarrow")},
+    }
+
+
+def _frame_labels(df: pd.DataFrame) -> np.ndarray:
+    """MAAD's frame label: max over agents, with ignore (2) above abnormal (1)."""
+    return df.groupby(["episode_id", "t"])["label"].max().to_numpy()
+
+
+def _version(package: str) -> str:
+    try:
+        return metadata.version(package)
+    except metadata.PackageNotFoundError:
+        return "unknown"
