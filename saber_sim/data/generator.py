@@ -174,7 +174,10 @@ def generate(preset: Preset, seed: int, out: str | os.PathLike, workers: int = 1
     out = Path(out)
     if out.exists() and not overwrite:
         raise FileExistsError(f"output {out} exists; pass --overwrite to replace it or choose another --out")
-    out.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise PermissionError(f"cannot create {out.parent} ({err.strerror}); choose another --out") from None
     if not os.access(out.parent, os.W_OK):
         raise PermissionError(f"cannot write to {out.parent}; choose a writable --out")
     tables = generate_tables(preset, seed, workers, progress)

@@ -4,19 +4,35 @@ from __future__ import annotations
 from saber_sim.models.base import Detector, load_checkpoint
 from saber_sim.models.cvm import CVM
 
-#: name -> detector class; torch models register lazily in :func:`detector_class`.
+import importlib
+
+#: name -> detector class for models without torch.
 _EAGER: dict[str, type[Detector]] = {CVM.name: CVM}
+#: name -> "module:Class" for torch models, imported on first use (generation never pays for torch).
+_LAZY: dict[str, str] = {
+    "saber-vae": "saber_sim.models.saber:SaberVAE",
+    "saber-ae": "saber_sim.models.saber:SaberAE",
+    "att-lstm-vae": "saber_sim.models.saber:AttLSTMVAE",
+    "vv-rae": "saber_sim.models.saber:VVRAE",
+    "rae-pred": "saber_sim.models.saber:RAEPred",
+    "rae-recon": "saber_sim.models.rae_recon:RAERecon",
+    "stgae": "saber_sim.models.stgae:STGAE",
+    "stgae-kde": "saber_sim.models.stgae:STGAEKDE",
+}
 
 
 def detector_class(name: str) -> type[Detector]:
     """The detector class registered under ``name`` (a clear error lists the choices)."""
     if name in _EAGER:
         return _EAGER[name]
+    if name in _LAZY:
+        module, cls = _LAZY[name].split(":")
+        return getattr(importlib.import_module(module), cls)
     raise ValueError(f"unknown model {name!r}; choose from {sorted(available())}")
 
 
 def available() -> list[str]:
-    return sorted(_EAGER)
+    return sorted({**_EAGER, **_LAZY})
 
 
 def load_detector(path) -> Detector:

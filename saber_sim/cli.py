@@ -1,0 +1,109 @@
+"""The ``saber-sim`` command line: argument parsing only, calling the library."""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from dataclasses import asdict
+from pathlib import Path
+
+
+def _add_generate(sub) -> None:
+    p = sub.add_parser("generate", help="generate a labelled dataset (parquet + meta.json)")
+    p.add_argument("--preset", default="maad", help="preset id or name (default: maad, the latest maad-vN)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", required=True, help="output folder (refused if it exists, unless --overwrite)")
+    p.add_argument("--workers", type=int, default=1, help="parallel processes (output identical to 1)")
+    p.add_argument("--overwrite", action="store_true")
+    p.add_argument("--train-episodes", type=int)
+    p.add_argument("--val-episodes", type=int)
+    p.add_argument("--test-normal-episodes", type=int)
+    p.add_argument("--test-per-class", type=int)
+    p.add_argument("--behaviours", help="comma-separated anomaly classes for the test split")
+    p.add_argument("--intensity", type=float, nargs=2, metavar=("LOW", "HIGH"), help="intensity range in [0, 1]")
+    p.add_argument("--background-vehicles", type=int)
+    p.add_argument("--lane-width", type=float, help="[m]")
+    p.add_argument("--road-length", type=float, help="[m]")
+    p.add_argument("--maad-export", action="store_true", help="also write MAAD's text format under OUT/maad/")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=cmd_generate)
+
+
+def cmd_generate(args) -> int:
+    from saber_sim.data.generator import generate
+    from saber_sim.data.presets import customise, get_preset
+
+    preset = get_preset(args.preset)
+    road = preset.road
+    if args.lane_width is not None or args.road_length is not None:
+        from envs.road import RoadGeometry
+
+        changes = {"lane_width": args.lane_width, "length": args.road_length}
+        road = RoadGeometry(**{**asdict(road), **{k: v for k, v in changes.items() if v is not None}})
+    preset = customise(
+        preset,
+        train_episodes=args.train_episodes,
+        val_episodes=args.val_episodes,
+        test_normal_episodes=args.test_normal_episodes,
+        test_per_class=args.test_per_class,
+        behaviours=tuple(b.strip() for b in args.behaviours.split(",")) if args.behaviours else None,
+        intensity=tuple(args.intensity) if args.intensity else None,
+        background_vehicles=args.background_vehicles,
+        road=road if road is not preset.road else None,
+    ).validate()
+    if args.workers < 1:
+        raise ValueError(f"--workers must be >= 1, got {args.workers}")
+    meta = generate(preset, args.seed, args.out, workers=args.workers, overwrite=args.overwrite,
+                    progress=not args.no_progress)
+    if args.maad_export:
+        from saber_sim.data.io import read_dataset
+        from saber_sim.data.maad import export_maad
+
+        export_maad(read_dataset(args.out), Path(args.out) / "maad", overwrite=True)
+    print(json.dumps({"out": str(args.out), "preset": meta["preset"], "counts": meta["counts"]}, indent=2))
+    return 0
+
+
+def _add_render(sub) -> None:
+    p = sub.add_parser("render", help="draw one episode (PNG or GIF), vehicles coloured by label")
+    p.add_argument("--data", required=True, help="dataset folder")
+    p.add_argument("--split", default="test", choices=("train", "val", "test"))
+    p.add_argument("--episode", type=int, help="episode id (default: the split's first anomaly episode)")
+    p.add_argument("--out", required=True, help="output .png or .gif")
+    p.set_defaults(func=cmd_render)
+
+
+def cmd_render(args) -> int:
+    from saber_sim.data.io import dataset_geometry, read_dataset
+    from saber_sim.render import render_episode
+
+    tables = read_dataset(args.data, splits=(args.split,))
+    df = tables[args.split]
+    episode = args.episode
+    if episode is None:
+        acting = df[df["behavior"] != "normal"]
+        episode = int((acting if len(acting) else df)["episode_id"].iloc[0])
+    path = render_episode(df, episode, dataset_geometry(args.data), args.out)
+    print(path)
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="saber-sim", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+    _add_generate(sub)
+    _add_render(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except (ValueError, FileExistsError, FileNotFoundError, PermissionError) as err:
+        print(f"saber-sim {args.command}: error: {err}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
