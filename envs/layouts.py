@@ -70,12 +70,15 @@ def overtaken(rng, geo, duration, a, b) -> tuple[Slot, Slot]:
 
 
 def following(rng, geo, duration, a, b) -> tuple[Slot, Slot]:
-    """The subject follows its partner in the same lane at its own desired time gap."""
+    """The subject follows its partner in the same lane at its own time gap, content not to overtake."""
     d = int(rng.choice([1, -1]))
     lane = int(rng.integers(geo.lanes_per_direction))
     s = rng.uniform(*START)
     lead = b
-    follow = _with_speed(a, lead.desired_speed + rng.uniform(0.0, 1.0))
+    # IDM needs a desired speed above the leader's to close up to a normal gap; a high
+    # lane-change threshold makes this driver one who follows and never changes lane.
+    follow = replace(a, desired_speed=float(lead.desired_speed + rng.uniform(5.0, 8.0)),
+                     lane_change_gain=float("inf"))
     gap = a.jam_gap + follow.time_headway * lead.desired_speed * rng.uniform(1.0, 1.3)
     return Slot(d, lane, s, follow), Slot(d, lane, s + gap, lead)
 

@@ -36,7 +36,9 @@ class DriverDistribution:
     headway_log_std: float = 0.25  # [] log-normal shape of the time gap
     jam_gap: tuple[float, float] = (8.0, 12.0)  # [m] IDM jam distance incl. car length, uniform
     politeness: tuple[float, float] = (0.0, 0.5)  # [] MOBIL politeness, uniform
-    keep_right: float = 0.2  # [m/s2] MOBIL bias towards the right lane
+    keep_right: float = 0.3  # [m/s2] MOBIL bias towards the right lane (Kesting et al. 2007: 0.3)
+    lane_change_gain_median: float = 0.3  # [m/s2] MOBIL threshold, log-normal median (drivers differ
+    lane_change_gain_log_std: float = 0.5  # [] in how eagerly they overtake)
     speed_fluctuation: float = 0.6  # [m/s] stationary std of the desired-speed OU process
     speed_fluctuation_tau: float = 6.0  # [s] its time constant
     lateral_fluctuation: float = 0.2  # [m] stationary std of the lateral-offset OU process
@@ -50,6 +52,7 @@ class DriverDistribution:
             jam_gap=float(rng.uniform(*self.jam_gap)),
             politeness=float(rng.uniform(*self.politeness)),
             keep_right=self.keep_right,
+            lane_change_gain=float(self.lane_change_gain_median * np.exp(rng.normal(0.0, self.lane_change_gain_log_std))),
             speed_fluctuation=self.speed_fluctuation,
             speed_fluctuation_tau=self.speed_fluctuation_tau,
             lateral_fluctuation=self.lateral_fluctuation,
@@ -69,6 +72,7 @@ class DriverParams:
     jam_gap: float
     politeness: float
     keep_right: float
+    lane_change_gain: float
     speed_fluctuation: float
     speed_fluctuation_tau: float
     lateral_fluctuation: float
@@ -159,8 +163,14 @@ class NormalDriver(IDMVehicle):
         return steer_along(self, self.road.network.get_lane(target_lane_index), self.lateral_offset)
 
     def mobil(self, lane_index: LaneIndex) -> bool:
-        """MOBIL with a keep-right bias: moving right needs less gain, moving left more."""
+        """Asymmetric MOBIL for keep-right traffic (overtaking on the left only).
+
+        Moving right needs less gain and moving left more (the keep-right bias); a move to
+        the left counts only the driver's own advantage, so a slow car never moves left to
+        let a faster one pass on its right.
+        """
         towards_right = lane_index[2] > self.lane_index[2]
         bias = self.params.keep_right if towards_right else -self.params.keep_right
-        self.LANE_CHANGE_MIN_ACC_GAIN = type(self).LANE_CHANGE_MIN_ACC_GAIN - bias
+        self.LANE_CHANGE_MIN_ACC_GAIN = self.params.lane_change_gain - bias
+        self.POLITENESS = self.params.politeness if towards_right else 0.0
         return super().mobil(lane_index)
