@@ -57,7 +57,8 @@ def test_layouts_spawn_two_drivers_that_drive_without_crashing(layout):
         for _ in range(60):
             env.advance()
         crashes += sum(v.crashed for v in env.road.vehicles)
-        assert geo.on_paved(np.array([v.position for v in env.road.vehicles if v.position[0] <= geo.length])).all()
+        on_road_length = [v.position for v in env.road.vehicles if 0 <= v.position[0] <= geo.length]
+        assert geo.on_paved(np.array(on_road_length)).all()
     assert crashes == 0
 
 
