@@ -88,11 +88,78 @@ def cmd_render(args) -> int:
     return 0
 
 
+def _add_train(sub) -> None:
+    p = sub.add_parser("train", help="train a detector on a dataset's normal split")
+    p.add_argument("--model", required=True, help="detector name (see --help of evaluate for the list)")
+    p.add_argument("--data", required=True, help="dataset folder")
+    p.add_argument("--out", required=True, help="run folder (gets checkpoint.pt)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--epochs", type=int, help="maximum epochs (default: the model's; early stopping on val)")
+    p.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N")
+    p.add_argument("--resume", action="store_true", help="continue an interrupted run in --out")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=cmd_train)
+
+
+def cmd_train(args) -> int:
+    from saber_sim.training import train_run
+
+    path = train_run(args.model, args.data, args.out, seed=args.seed, epochs=args.epochs, device=args.device,
+                     resume=args.resume, progress=not args.no_progress)
+    print(path)
+    return 0
+
+
+def _add_evaluate(sub) -> None:
+    from saber_sim.models import available
+
+    p = sub.add_parser("evaluate", help="score runs on the test split; write the paper's tables, scores and plots")
+    p.add_argument("--data", required=True, help="dataset folder")
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--runs", nargs="*", default=[], help="run folders or checkpoints to evaluate")
+    p.add_argument("--scores", nargs="*", default=[],
+                   help="outside frame scores (parquet/csv: episode_id, t, model, seed, score)")
+    p.add_argument("--models", help=f"train these first (comma-separated; from {', '.join(available())})")
+    p.add_argument("--seeds", type=int, default=1, help="with --models: train seeds 0..K-1 of each model")
+    p.add_argument("--epochs", type=int, help="with --models: maximum epochs")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--episodes", type=int, nargs="*", help="test episodes to plot (default: normal, off-road, wrong-way)")
+    p.add_argument("--no-plots", action="store_true")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=cmd_evaluate)
+
+
+def cmd_evaluate(args) -> int:
+    from saber_sim.evaluation import evaluate
+    from saber_sim.metrics import to_markdown
+    from saber_sim.training import train_run
+
+    runs = list(args.runs)
+    if args.models:
+        if args.seeds < 1:
+            raise ValueError(f"--seeds must be >= 1, got {args.seeds}")
+        for model in [m.strip() for m in args.models.split(",") if m.strip()]:
+            for seed in range(args.seeds):
+                run = Path(args.out) / "runs" / f"{model}-seed{seed}"
+                train_run(model, args.data, run, seed=seed, epochs=args.epochs, device=args.device,
+                          resume=(run / "checkpoint.pt").exists(), progress=not args.no_progress)
+                runs.append(run)
+    result = evaluate(args.data, runs, args.out, extra_scores=args.scores, episodes=args.episodes,
+                      plots=not args.no_plots)
+    print(f"dataset {result['report']['dataset']['preset']} (content {result['report']['dataset']['content_hash'][:12]})")
+    print("\nTable 1 (percent, mean ± std over seeds)\n" + to_markdown(result["table1"]))
+    print("Table 3: AUROC per anomaly class\n" + to_markdown(result["table3"]))
+    print(f"outputs in {args.out}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="saber-sim", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
     _add_generate(sub)
     _add_render(sub)
+    _add_train(sub)
+    _add_evaluate(sub)
     return parser
 
 
@@ -100,7 +167,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except (ValueError, FileExistsError, FileNotFoundError, PermissionError) as err:
+    except (ValueError, FileExistsError, FileNotFoundError, PermissionError) as err:  # bad input, not a bug
         print(f"saber-sim {args.command}: error: {err}", file=sys.stderr)
         return 2
 

@@ -1,0 +1,193 @@
+"""Score trained runs on a dataset's test split and write the paper's tables, scores and plots.
+
+Outputs in ``out/``:
+
+- ``metrics.json``: every run's overall, per-class and per-intensity metrics, the mean ± std
+  (ddof=1) summaries, and the dataset's preset, version and content hash;
+- ``table1.md`` (AUROC, AUPR-Abnormal, AUPR-Normal, FPR@95%TPR per model), ``table3.md``
+  (AUROC per anomaly class) and ``table3_intensity.md`` (AUROC per intensity bin);
+- ``scores.parquet`` (``episode_id, t, model, seed, score, label, behavior`` per test frame)
+  and ``vehicle_scores.parquet`` (per vehicle per step), so anyone can recompute the
+  metrics; outside scores with the same columns join the tables (``extra_scores``);
+- ``roc.png``, ``episodes/*.png`` (trajectories by label with the score curve) and
+  ``latent.png`` (the latent space of the test windows, for models that expose one).
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+from sklearn.metrics import roc_curve
+
+from saber_sim.data.io import dataset_geometry, read_dataset, read_meta
+from saber_sim.features import frame_tensors, gather, window_starts
+from saber_sim.metrics import INTENSITY_BINS, frame_table, join_scores, run_metrics, summarise, table1, table3, to_markdown
+from saber_sim.models import load_checkpoint, load_detector
+from saber_sim.scoring import score_table
+from saber_sim.training import CHECKPOINT, check_compatible
+
+SCORE_COLUMNS = ["episode_id", "t", "model", "seed", "score"]
+
+
+def score_runs(data: str | Path, runs: list[str | Path]) -> tuple[pd.DataFrame, pd.DataFrame, dict]:
+    """Frame and vehicle scores of every run on the test split, and the loaded detectors by run."""
+    meta = read_meta(data)
+    test = read_dataset(data, ("test",))["test"]
+    frames, vehicles, detectors = [], [], {}
+    for run in runs:
+        path = Path(run) / CHECKPOINT if Path(run).is_dir() else Path(run)
+        ckpt = load_checkpoint(path)
+        check_compatible(ckpt, meta, path)
+        if not ckpt.get("complete", True):
+            raise ValueError(f"{path} is an unfinished training run; finish it with train.py --resume")
+        det = load_detector(path)
+        seed = int(ckpt.get("seed", 0))
+        f, v = score_table(det, test, float(meta["dt"]))
+        frames.append(f.assign(model=det.name, seed=seed))
+        vehicles.append(v.assign(model=det.name, seed=seed))
+        detectors[(det.name, seed)] = det
+    empty = pd.DataFrame(columns=SCORE_COLUMNS)
+    return (pd.concat(frames, ignore_index=True) if frames else empty,
+            pd.concat(vehicles, ignore_index=True) if vehicles else empty, detectors)
+
+
+def read_scores(path: str | Path) -> pd.DataFrame:
+    """An outside detector's frame scores (parquet or CSV with ``episode_id, t, model, seed, score``)."""
+    path = Path(path)
+    df = pd.read_parquet(path) if path.suffix == ".parquet" else pd.read_csv(path)
+    missing = [c for c in SCORE_COLUMNS if c not in df.columns]
+    if missing:
+        raise ValueError(f"{path}: score file is missing columns {missing}; expected {SCORE_COLUMNS}")
+    return df[SCORE_COLUMNS]
+
+
+def evaluate(data: str | Path, runs: list[str | Path], out: str | Path, extra_scores: list[str | Path] = (),
+             episodes: list[int] | None = None, plots: bool = True) -> dict:
+    """Score ``runs`` (and ``extra_scores``) on the test split; write the outputs listed in the module docstring."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    meta = read_meta(data)
+    test = read_dataset(data, ("test",))["test"]
+    frames, vehicles, detectors = score_runs(data, runs)
+    outside = [read_scores(p) for p in extra_scores]
+    scores = pd.concat([frames[SCORE_COLUMNS], *outside], ignore_index=True)
+    if scores.empty:
+        raise ValueError("nothing to evaluate: give --runs and/or --scores")
+    labels = frame_table(test)
+    results = run_metrics(labels, scores)
+    t1 = table1(results["overall"])
+    t3 = table3(results["class"])
+    t3i = table3(results["intensity"], order=list(INTENSITY_BINS))
+    report = {
+        "dataset": {k: meta[k] for k in ("preset", "preset_name", "preset_version", "seed", "content_hash")},
+        "runs": results["overall"].to_dict("records"),
+        "per_class": results["class"].to_dict("records"),
+        "per_intensity": results["intensity"].to_dict("records"),
+        "summary": _summary_json(results["overall"]),
+    }
+    _write_text(out / "metrics.json", json.dumps(_plain(report), indent=2, allow_nan=False) + "\n")
+    _write_text(out / "table1.md", to_markdown(t1))
+    _write_text(out / "table3.md", to_markdown(t3))
+    _write_text(out / "table3_intensity.md", to_markdown(t3i))
+    labelled = scores.merge(labels[["episode_id", "t", "label", "behavior"]], on=["episode_id", "t"], how="left")
+    _write_parquet(out / "scores.parquet", labelled)
+    _write_parquet(out / "vehicle_scores.parquet", vehicles)
+    if plots:
+        write_plots(out, data, test, labels, scores, detectors, episodes)
+    return {"table1": t1, "table3": t3, "table3_intensity": t3i, "report": report}
+
+
+def write_plots(out: Path, data, test: pd.DataFrame, labels: pd.DataFrame, scores: pd.DataFrame,
+                detectors: dict, episodes: list[int] | None) -> None:
+    """ROC curves (first run of each model), chosen episodes' score curves, the latent space."""
+    from saber_sim.plots import plot_episode_scores, plot_latent, plot_roc
+
+    curves = {}
+    for model, run in scores.groupby("model", sort=False):
+        first = run[run["seed"] == run["seed"].min()]
+        ev = join_scores(labels, first)
+        y = (ev["label"] == 1).to_numpy(int)
+        fpr, tpr, _ = roc_curve(y, ev["score"].to_numpy(float))
+        curves[f"{model} (seed {first['seed'].iloc[0]})"] = (fpr, tpr, float(np.trapezoid(tpr, fpr)))
+    plot_roc(curves, out / "roc.png")
+    geometry = dataset_geometry(data)
+    best = _preferred_model(scores)
+    run = scores[(scores["model"] == best) & (scores["seed"] == scores.loc[scores["model"] == best, "seed"].min())]
+    for ep in episodes if episodes is not None else default_episodes(labels):
+        plot_episode_scores(test, run, ep, geometry, out / "episodes" / f"{best}_episode{ep}.png")
+    for (name, seed), det in detectors.items():
+        if hasattr(det, "window_latents"):
+            lat, abnormal = test_latents(det, test, float(read_meta(data)["dt"]))
+            plot_latent(lat, abnormal, out / f"latent_{name}_seed{seed}.png")
+            break
+
+
+def default_episodes(labels: pd.DataFrame, k: int = 3) -> list[int]:
+    """A normal test episode, then off-road and wrong-way ones if present (as the paper's Figure 3)."""
+    per_ep = labels.groupby("episode_id")["behavior"].agg(lambda b: next((x for x in b if x != "normal"), "normal"))
+    chosen = []
+    for cls in ("normal", "off_road", "wrong_way"):
+        hits = per_ep[per_ep == cls]
+        if len(hits):
+            chosen.append(int(hits.index[0]))
+    return chosen[:k]
+
+
+def test_latents(det, test: pd.DataFrame, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """Latent of each vehicle at each test window's last step, and whether that step is abnormal."""
+    frames = frame_tensors(test, dt)
+    starts = window_starts(frames, det.window)
+    lat, abnormal = [], []
+    for i in range(0, len(starts), 512):
+        s = starts[i : i + 512]
+        batch = gather(frames, s, det.window, det.radius)
+        z = det.window_latents(batch)  # (B, N, j)
+        last = frames.label[s + det.window - 1]  # (B, N)
+        lat.append(z[batch.vehicle_mask])
+        abnormal.append(last[batch.vehicle_mask] == 1)
+    return np.concatenate(lat), np.concatenate(abnormal)
+
+
+def _preferred_model(scores: pd.DataFrame) -> str:
+    models = list(pd.unique(scores["model"]))
+    return "saber-vae" if "saber-vae" in models else models[0]
+
+
+def _summary_json(overall: pd.DataFrame) -> dict:
+    metrics = ["auroc", "aupr_abnormal", "aupr_normal", "fpr95"]
+    s = summarise(overall, metrics)
+    return {model: {m: {stat: s.loc[model, (m, stat)] for stat in ("mean", "std", "n")} for m in metrics}
+            for model in s.index}
+
+
+def _plain(x):
+    """JSON-ready copy: numpy scalars to Python, NaN/inf to None."""
+    if isinstance(x, dict):
+        return {str(k): _plain(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_plain(v) for v in x]
+    if isinstance(x, (np.integer, np.bool_)):
+        return x.item()
+    if isinstance(x, (float, np.floating)):
+        return float(x) if np.isfinite(x) else None
+    return x
+
+
+def _write_text(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(text)
+    tmp.replace(path)
+
+
+def _write_parquet(path: Path, df: pd.DataFrame) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    df.to_parquet(tmp, index=False)
+    tmp.replace(path)
+
+
+def checkpoint_meta(run: str | Path) -> dict:
+    """The dataset meta stored in a run's checkpoint (for regenerating matching scenes)."""
+    path = Path(run) / CHECKPOINT if Path(run).is_dir() else Path(run)
+    return load_checkpoint(path)["dataset"]
