@@ -1,0 +1,369 @@
+"""SABeR-VAE (Section 3.2-3.3 of the paper) and its ablations, one configurable network.
+
+Per vehicle, per step t of a window (vehicles folded into the batch axis throughout):
+
+1. vehicle-vehicle attention: query ``f_Q(X_t)``, keys/values ``f_K, f_V(R_t^(i,j))`` over the
+   vehicles j within ``d`` (the vehicle itself always counts) -> ``p_VV_t``;
+2. lane-vehicle attention: query ``f_Q(X_t)``, keys/values from the 3 lane nodes ``L_t``,
+   impermissible nodes masked -> ``p_LV_t`` (zero when no node is permissible);
+3. ``h_t = GRU(h_{t-1}, f_e(p_VV_t))``; ``mu_t = f_mu(h_t)``, ``sigma_t = softplus(f_sigma(h_t))``;
+4. propagation to t+1, by tridiagonal Koopman matrices from ``f_aux(mu_t, p_LV_t)`` and
+   ``f_aux(sigma_t, p_LV_t)`` (or, in ablations, an MLP or an LSTM);
+5. one shared decoder: ``X_hat_t = f_dec(z_t)`` (reconstruction), ``X_hat_{t+1} = f_dec(z_{t+1})``
+   (prediction); z is a reparameterised sample in training and the mean otherwise.
+
+Both attentions have 8 heads, scaled by sqrt(head size), no output projection (the paper's
+equations; f_e and f_aux follow). Inputs are divided by fixed constants of the config:
+displacements by ``x_scale``, lane offsets by ``lane_scale``, neighbour offsets by ``radius``;
+the decoder predicts scaled displacements and errors are reported in metres.
+
+Loss (per window, over observed vehicles only): mean over steps of the Euclidean norm
+``||X^+ - X_hat^+||_2`` (prediction, steps 1..T'-1) plus the same on ``X^-`` (reconstruction,
+steps 0..T'-2), in scaled units, as the paper writes it (norm, not squared), plus
+``beta1 * KL(propagated)`` and ``beta2 * KL(current)``, each KL summed over latent dimensions.
+Score: the one-step prediction error ``||X_{t+1} - X_hat_{t+1}||_2`` [m]; step 0 is NaN.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from saber_sim.models.torch_base import ModelConfig, TorchDetector, WindowTensors, l2, masked_mean
+
+MIN_SIGMA = 1e-4  #: floor of every latent standard deviation [scaled units]
+PROPAGATIONS = ("koopman", "mlp", "lstm")
+
+
+@dataclass
+class SaberConfig(ModelConfig):
+    """Architecture of the SABeR family; defaults are SABeR-VAE's (Appendix A).
+
+    ``embed_size`` is the GRU encoder embedding size (f_e output and GRU hidden size; also the
+    hidden width of f_mu, f_sigma, f_dec and the propagators); ``attention_size`` is D, the
+    total over ``heads`` (also the hidden width of the attention MLPs).
+    """
+
+    embed_size: int = 32
+    latent_size: int = 2  #: j
+    attention_size: int = 32  #: D
+    heads: int = 8
+    beta1: float = 1e-6  #: weight of KL(propagated distribution)
+    beta2: float = 1e-6  #: weight of KL(current distribution)
+    vv_attention: bool = True  #: False: f_e embeds X_t directly (RAE-Pred)
+    lane_attention: bool = True  #: False: propagation sees no p_LV
+    variational: bool = True  #: False: z = mu, no sigma, no KL (autoencoder)
+    propagation: str = "koopman"  #: "koopman", "mlp" (deterministic only) or "lstm"
+    score_samples: int = 0  #: 0: score with z = mu; K > 0: mean error over K samples of z
+    x_scale: float = 5.0  #: displacement scale [m]
+    lane_scale: float = 10.0  #: lane-node offset scale [m]; neighbour offsets use radius
+
+    def __post_init__(self) -> None:
+        if self.propagation not in PROPAGATIONS:
+            raise ValueError(f"propagation must be one of {PROPAGATIONS}, got {self.propagation!r}")
+        if self.propagation == "mlp" and self.variational:
+            raise ValueError("the MLP propagation is deterministic: set variational=False")
+        if self.attention_size % self.heads:
+            raise ValueError(f"attention_size {self.attention_size} is not a multiple of heads {self.heads}")
+        if self.score_samples < 0 or (self.score_samples and not self.variational):
+            raise ValueError("score_samples must be 0, or > 0 for a variational model")
+
+
+@dataclass
+class SaberVAEConfig(SaberConfig):
+    """SABeR-VAE: both attentions, Koopman propagation, variational (Appendix A values)."""
+
+    embed_size: int = 32
+    latent_size: int = 2
+    attention_size: int = 32
+
+
+@dataclass
+class SaberAEConfig(SaberConfig):
+    """SABeR-AE: SABeR-VAE with a deterministic latent (z = mu, no KL)."""
+
+    embed_size: int = 64
+    latent_size: int = 64
+    attention_size: int = 64
+    variational: bool = False
+
+
+@dataclass
+class AttLSTMVAEConfig(SaberConfig):
+    """Att-LSTM-VAE: the Koopman step replaced by an LSTM over (mu_t, sigma_t, p_LV_t)."""
+
+    propagation: str = "lstm"
+
+
+@dataclass
+class VVRAEConfig(SaberConfig):
+    """VV-RAE: vehicle attention only; deterministic, latent propagated by an MLP of mu_t alone."""
+
+    lane_attention: bool = False
+    variational: bool = False
+    propagation: str = "mlp"
+
+
+@dataclass
+class RAEPredConfig(SaberConfig):
+    """RAE-Pred: no attention (GRU over f_e(X_t)); deterministic MLP propagation of mu_t."""
+
+    embed_size: int = 64
+    vv_attention: bool = False
+    lane_attention: bool = False
+    variational: bool = False
+    propagation: str = "mlp"
+
+
+def mlp(n_in: int, hidden: int, n_out: int) -> nn.Sequential:
+    return nn.Sequential(nn.Linear(n_in, hidden), nn.ReLU(), nn.Linear(hidden, n_out))
+
+
+def masked_attention(q: Tensor, k: Tensor, v: Tensor, mask: Tensor, heads: int) -> Tensor:
+    """Multi-head scaled dot-product attention of one query over M keys per leading index.
+
+    q ``(..., D)``, k and v ``(..., M, D)``, mask ``(..., M)`` -> ``(..., D)``. Masked scores are
+    the most negative float (exactly -inf's weights wherever a key is valid) and masked weights
+    are zeroed, so a query with no valid key gets a zero output instead of NaN.
+    """
+    dh = q.shape[-1] // heads
+    q = q.unflatten(-1, (heads, dh))
+    k = k.unflatten(-1, (heads, dh))
+    v = v.unflatten(-1, (heads, dh))
+    m = mask[..., None]  # (..., M, 1) over heads
+    # broadcast products rather than einsum: M is small (3 lane nodes, a few vehicles)
+    scores = (q.unsqueeze(-3) * k).sum(-1) / math.sqrt(dh)  # (..., M, H)
+    w = torch.softmax(scores.masked_fill(~m, torch.finfo(scores.dtype).min), dim=-2) * m
+    return (w.unsqueeze(-1) * v).sum(-3).flatten(-2)
+
+
+class Attention(nn.Module):
+    """MLP query of a vehicle's displacement, MLP keys/values of M 2-D offsets, masked."""
+
+    def __init__(self, size: int, heads: int) -> None:
+        super().__init__()
+        self.heads = heads
+        self.f_q, self.f_k, self.f_v = mlp(2, size, size), mlp(2, size, size), mlp(2, size, size)
+
+    def forward(self, x: Tensor, offsets: Tensor, mask: Tensor) -> Tensor:
+        return masked_attention(self.f_q(x), self.f_k(offsets), self.f_v(offsets), mask, self.heads)
+
+
+def tridiagonal(entries: Tensor, j: int) -> Tensor:
+    """``(..., 3j-2)`` -> ``(..., j, j)``: main diagonal, then super-, then sub-diagonal."""
+    main, sup, sub = entries[..., :j], entries[..., j : 2 * j - 1], entries[..., 2 * j - 1 :]
+    return torch.diag_embed(main) + torch.diag_embed(sup, offset=1) + torch.diag_embed(sub, offset=-1)
+
+
+def tridiagonal_matvec(entries: Tensor, x: Tensor) -> Tensor:
+    """``tridiagonal(entries, j) @ x`` for ``x`` ``(..., j)`` in O(j), without the dense matrix."""
+    j = x.shape[-1]
+    main, sup, sub = entries[..., :j], entries[..., j : 2 * j - 1], entries[..., 2 * j - 1 :]
+    out = main * x
+    if j > 1:
+        out = out + F.pad(sup * x[..., 1:], (0, 1)) + F.pad(sub * x[..., :-1], (1, 0))
+    return out
+
+
+def _with(state: Tensor, cond: Tensor | None) -> Tensor:
+    return state if cond is None else torch.cat([state, cond], dim=-1)
+
+
+class KoopmanPropagation(nn.Module):
+    """``mu' = K_mu mu + mu``, ``sigma' = |K_sigma sigma + sigma|`` (floored at MIN_SIGMA).
+
+    ``K = tridiagonal(f_aux(state, p_LV))``. The absolute value keeps sigma positive while
+    equal to the paper's update wherever that is already positive.
+    """
+
+    def __init__(self, j: int, cond: int, hidden: int, variational: bool) -> None:
+        super().__init__()
+        self.j = j
+        self.aux_mu = mlp(j + cond, hidden, 3 * j - 2)
+        self.aux_sigma = mlp(j + cond, hidden, 3 * j - 2) if variational else None
+
+    def matrices(self, aux: nn.Module, state: Tensor, cond: Tensor | None) -> Tensor:
+        """Koopman matrices ``(..., j, j)`` of ``aux`` (``self.aux_mu`` or ``self.aux_sigma``), for inspection."""
+        return tridiagonal(aux(_with(state, cond)), self.j)
+
+    def _step(self, aux: nn.Module, state: Tensor, cond: Tensor | None) -> Tensor:
+        return tridiagonal_matvec(aux(_with(state, cond)), state) + state
+
+    def forward(self, mu: Tensor, sigma: Tensor | None, cond: Tensor | None) -> tuple[Tensor, Tensor | None]:
+        mu_next = self._step(self.aux_mu, mu, cond)
+        if sigma is None:
+            return mu_next, None
+        return mu_next, self._step(self.aux_sigma, sigma, cond).abs().clamp_min(MIN_SIGMA)
+
+
+class MLPPropagation(nn.Module):
+    """Deterministic residual step ``mu' = mu + MLP(mu[, p_LV])``."""
+
+    def __init__(self, j: int, cond: int, hidden: int) -> None:
+        super().__init__()
+        self.f = mlp(j + cond, hidden, j)
+
+    def forward(self, mu: Tensor, sigma: Tensor | None, cond: Tensor | None) -> tuple[Tensor, None]:
+        return mu + self.f(_with(mu, cond)), None
+
+
+class LSTMPropagation(nn.Module):
+    """Recurrent decoder in latent space: an LSTM over ``(mu_t[, sigma_t][, p_LV_t])``, t = 0..
+
+    ``mu_{t+1} = mu_t + W_mu h_t``, ``sigma_{t+1} = softplus(W_sigma h_t) + MIN_SIGMA``; causal in t.
+    """
+
+    def __init__(self, j: int, cond: int, hidden: int, variational: bool) -> None:
+        super().__init__()
+        self.lstm = nn.LSTM(j * (2 if variational else 1) + cond, hidden, batch_first=True)
+        self.head_mu = nn.Linear(hidden, j)
+        self.head_sigma = nn.Linear(hidden, j) if variational else None
+
+    def forward(self, mu: Tensor, sigma: Tensor | None, cond: Tensor | None) -> tuple[Tensor, Tensor | None]:
+        x = _with(mu if sigma is None else torch.cat([mu, sigma], -1), cond)  # (B, N, T, .)
+        h, _ = self.lstm(x.flatten(0, 1))
+        h = h.unflatten(0, x.shape[:2])
+        if sigma is None:
+            return mu + self.head_mu(h), None
+        return mu + self.head_mu(h), F.softplus(self.head_sigma(h)) + MIN_SIGMA
+
+
+@dataclass
+class SaberOutput:
+    """Network outputs in (B, N, T, .) layout, scaled units; ``*_next[t]`` is about step t+1."""
+
+    mu: Tensor  # (B, N, T, j)
+    sigma: Tensor | None
+    mu_next: Tensor  # (B, N, T-1, j)
+    sigma_next: Tensor | None
+    x_rec: Tensor  # (B, N, T, 2)
+    x_pred: Tensor  # (B, N, T-1, 2)
+
+
+class SaberNet(nn.Module):
+    """The SABeR network for any :class:`SaberConfig` (see the module docstring)."""
+
+    def __init__(self, cfg: SaberConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        E, j, D = cfg.embed_size, cfg.latent_size, cfg.attention_size
+        self.vv = Attention(D, cfg.heads) if cfg.vv_attention else None
+        self.lv = Attention(D, cfg.heads) if cfg.lane_attention else None
+        self.f_e = mlp(D if cfg.vv_attention else 2, E, E)
+        self.gru = nn.GRU(E, E, batch_first=True)
+        self.f_mu = mlp(E, E, j)
+        self.f_sigma = mlp(E, E, j) if cfg.variational else None
+        cond = D if cfg.lane_attention else 0
+        if cfg.propagation == "koopman":
+            self.propagate = KoopmanPropagation(j, cond, E, cfg.variational)
+        elif cfg.propagation == "lstm":
+            self.propagate = LSTMPropagation(j, cond, E, cfg.variational)
+        else:
+            self.propagate = MLPPropagation(j, cond, E)
+        self.f_dec = mlp(j, E, 2)
+
+    def encode(self, x: WindowTensors) -> tuple[Tensor, Tensor | None, Tensor | None]:
+        """Current latents ``mu, sigma`` ``(B, N, T, j)`` and lane features ``p_LV`` ``(B, N, T, D)``."""
+        cfg = self.cfg
+        X = x.X.transpose(1, 2) / cfg.x_scale  # (B, N, T, 2)
+        if self.vv is not None:
+            N = X.shape[1]
+            self_key = torch.eye(N, dtype=torch.bool, device=X.device)
+            R = x.R.permute(0, 2, 1, 3, 4) / cfg.radius  # (B, N, T, N, 2)
+            p_vv = self.vv(X, R, x.R_mask.permute(0, 2, 1, 3) | self_key[:, None, :])
+        else:
+            p_vv = X
+        h, _ = self.gru(self.f_e(p_vv).flatten(0, 1))
+        h = h.unflatten(0, X.shape[:2])
+        sigma = F.softplus(self.f_sigma(h)) + MIN_SIGMA if self.f_sigma is not None else None
+        p_lv = None
+        if self.lv is not None:
+            p_lv = self.lv(X, x.L.transpose(1, 2) / cfg.lane_scale, x.L_mask.transpose(1, 2))
+        return self.f_mu(h), sigma, p_lv
+
+    def forward(self, x: WindowTensors, sample: bool = False) -> SaberOutput:
+        """``sample``: decode reparameterised samples instead of the means."""
+        mu, sigma, p_lv = self.encode(x)
+        mu_next, sigma_next = self.propagate(_head(mu), _head(sigma), _head(p_lv))
+        draw = sample and sigma is not None
+        z = mu + torch.randn_like(mu) * sigma if draw else mu
+        z_next = mu_next + torch.randn_like(mu_next) * sigma_next if draw else mu_next
+        return SaberOutput(mu, sigma, mu_next, sigma_next, self.f_dec(z), self.f_dec(z_next))
+
+
+def _head(t: Tensor | None) -> Tensor | None:
+    """All steps but the last (the last has no successor in the window)."""
+    return None if t is None else t[:, :, :-1]
+
+
+def kl_standard_normal(mu: Tensor, sigma: Tensor) -> Tensor:
+    """KL(N(mu, sigma^2) || N(0, I)) summed over the last axis."""
+    return 0.5 * (sigma**2 + mu**2 - 1.0 - 2.0 * torch.log(sigma)).sum(-1)
+
+
+class SaberDetector(TorchDetector):
+    """Shared training loss and score of the SABeR family; subclasses only pick a config."""
+
+    Config = SaberConfig
+
+    def build(self) -> SaberNet:
+        return SaberNet(self.config)
+
+    def loss(self, module: SaberNet, x: WindowTensors) -> Tensor:
+        cfg = self.config
+        out = module(x, sample=module.training)
+        X = x.X.transpose(1, 2) / cfg.x_scale
+        observed = x.vehicle_mask[:, :, None]  # (B, N, 1) over steps
+        total = masked_mean(l2(out.x_pred, X[:, :, 1:], eps=1e-8), observed)
+        total = total + masked_mean(l2(out.x_rec[:, :, :-1], X[:, :, :-1], eps=1e-8), observed)
+        if out.sigma is not None:
+            total = total + cfg.beta1 * masked_mean(kl_standard_normal(out.mu_next, out.sigma_next), observed)
+            total = total + cfg.beta2 * masked_mean(kl_standard_normal(out.mu[:, :, :-1], out.sigma[:, :, :-1]), observed)
+        return total
+
+    def errors(self, module: SaberNet, x: WindowTensors) -> Tensor:
+        cfg = self.config
+        out = module(x)
+        target = x.X.transpose(1, 2)[:, :, 1:]  # (B, N, T-1, 2) [m]
+        if cfg.score_samples:
+            g = torch.Generator(device=out.mu_next.device).manual_seed(self.train_config.seed)
+            eps = torch.randn((cfg.score_samples, *out.mu_next.shape), generator=g, device=g.device)
+            pred = module.f_dec(out.mu_next + eps * out.sigma_next) * cfg.x_scale
+            err = l2(pred, target).mean(0)
+        else:
+            err = l2(out.x_pred * cfg.x_scale, target)
+        err = F.pad(err, (1, 0), value=math.nan)  # step 0 has no prediction
+        return err.transpose(1, 2)
+
+
+class SaberVAE(SaberDetector):
+    name = "saber-vae"
+    Config = SaberVAEConfig
+    train_defaults = {"lr": 5e-5, "batch_size": 32}
+
+
+class SaberAE(SaberDetector):
+    name = "saber-ae"
+    Config = SaberAEConfig
+    train_defaults = {"lr": 5e-5, "batch_size": 64}
+
+
+class AttLSTMVAE(SaberDetector):
+    name = "att-lstm-vae"
+    Config = AttLSTMVAEConfig
+    train_defaults = {"lr": 5e-5, "batch_size": 32}
+
+
+class VVRAE(SaberDetector):
+    name = "vv-rae"
+    Config = VVRAEConfig
+    train_defaults = {"lr": 5e-4, "batch_size": 128}
+
+
+class RAEPred(SaberDetector):
+    name = "rae-pred"
+    Config = RAEPredConfig
+    train_defaults = {"lr": 5e-5, "batch_size": 32}

@@ -1,0 +1,236 @@
+"""STGAE / STGAE-KDE: adjacency, loss, shapes, a training step, KDE scoring, persistence."""
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+
+from saber_sim.data.schema import COLUMNS, conform
+from saber_sim.features import WINDOW, frame_tensors, gather, window_starts
+from saber_sim.models import load_detector
+from saber_sim.models.stgae import (
+    STGAE,
+    STGAEKDE,
+    STGAENet,
+    bivariate_nll,
+    position_errors,
+    relative_adjacency,
+    sample_bivariate,
+)
+from saber_sim.models.torch_base import to_tensors
+
+DT = 0.2  # [s]
+SPEED = 25.0  # [m/s]
+
+
+def _table(n_episodes: int = 3, steps: int = 30, jump_at: int | None = None, seed: int = 0) -> pd.DataFrame:
+    """Two vehicles per episode driving straight at ~SPEED along x, in lanes y = 0 and 4 [m].
+
+    ``jump_at``: vehicle 0 jumps 3 m sideways at that step (an abrupt lateral move).
+    """
+    rng = np.random.default_rng(seed)
+    t = np.arange(steps)
+    rows = []
+    for ep in range(n_episodes):
+        for vid, (x0, y0) in enumerate([(0.0, 0.0), (20.0, 4.0)]):
+            speed = SPEED + rng.normal(0.0, 0.5)
+            x = x0 + speed * DT * t + rng.normal(0.0, 0.02, steps)
+            y = y0 + rng.normal(0.0, 0.02, steps)
+            if jump_at is not None and vid == 0:
+                y[jump_at:] += 3.0
+            vx = np.concatenate([[speed], np.diff(x) / DT])
+            vy = np.concatenate([[0.0], np.diff(y) / DT])
+            part = pd.DataFrame({"episode_id": ep, "t": t, "vehicle_id": vid, "x": x, "y": y, "vx": vx, "vy": vy})
+            rows.append(part)
+    df = pd.concat(rows, ignore_index=True)
+    for col, dtype in COLUMNS.items():
+        if col in df:
+            continue
+        df[col] = "" if dtype == "str" else np.zeros(len(df), dtype=dtype)
+    df["time_s"] = df["t"] * DT
+    df["speed"] = np.hypot(df["vx"], df["vy"])
+    df["on_road"] = True
+    df["behavior"] = "normal"
+    df["front_x"], df["front_y"], df["front_ok"] = df["x"] + 5.0, df["y"], True
+    return conform(df)
+
+
+def _frames(**kw):
+    return frame_tensors(_table(**kw), dt=DT)
+
+
+TINY = {"epochs": 3, "batch_size": 16, "progress": False}
+
+
+@pytest.fixture(scope="module")
+def train_frames():
+    return _frames(n_episodes=3, steps=30)
+
+
+@pytest.fixture(scope="module")
+def stgae(train_frames):
+    return STGAE(train=TINY).fit(train_frames)
+
+
+@pytest.fixture(scope="module")
+def stgae_kde(train_frames):
+    return STGAEKDE(train=TINY).fit(train_frames)
+
+
+# -- adjacency ------------------------------------------------------------------------------
+def test_adjacency_symmetric_normalised_and_absent_disconnected():
+    torch.manual_seed(0)
+    X = torch.randn(2, 4, 3, 2)
+    present = torch.tensor([[True, True, False], [True, True, True]])
+    A = relative_adjacency(X, present)
+    assert A.shape == (2, 4, 3, 3)
+    torch.testing.assert_close(A, A.transpose(-1, -2))
+    # absent slot 2 of window 0: only its self-loop, normalised to 1
+    assert torch.all(A[0, :, 2, :2] == 0) and torch.all(A[0, :, :2, 2] == 0)
+    torch.testing.assert_close(A[0, :, 2, 2], torch.ones(4))
+    # D^-1/2 (W + I) D^-1/2 against a hand computation for window 1, step 0
+    x = X[1, 0]
+    W = 1.0 / torch.cdist(x, x).fill_diagonal_(1.0)
+    W = W.fill_diagonal_(0.0) + torch.eye(3)
+    d = W.sum(1).rsqrt()
+    torch.testing.assert_close(A[1, 0], d[:, None] * W * d[None, :])
+    torch.testing.assert_close(relative_adjacency(X, present, laplacian=True), torch.eye(3) - A)
+
+
+@pytest.mark.parametrize("case", ["lone", "identical"])
+def test_adjacency_finite_for_lone_agent_and_identical_displacements(case):
+    X = torch.ones(1, 5, 3, 2) * 5.0
+    present = torch.tensor([[True, False, False]]) if case == "lone" else torch.ones(1, 3, dtype=torch.bool)
+    A = relative_adjacency(X, present)
+    assert torch.isfinite(A).all()
+    # identical displacements: MAAD's rule gives no edge, so each agent keeps only itself
+    torch.testing.assert_close(A, torch.eye(3).expand(1, 5, 3, 3))
+
+
+# -- loss and sampling ----------------------------------------------------------------------
+def test_nll_matches_hand_computed_bivariate_gaussian():
+    mu, s, rho = np.array([0.3, -0.2]), np.array([0.5, 2.0]), 0.6
+    x = np.array([1.0, 0.7])
+    cov = np.array([[s[0] ** 2, rho * s[0] * s[1]], [rho * s[0] * s[1], s[1] ** 2]])
+    r = x - mu
+    expected = 0.5 * r @ np.linalg.solve(cov, r) + np.log(2 * np.pi) + 0.5 * np.log(np.linalg.det(cov))
+    params = torch.tensor([mu[0], mu[1], np.log(s[0]), np.log(s[1]), np.arctanh(rho)], dtype=torch.float64)
+    got = bivariate_nll(params, torch.tensor(x))
+    assert got.item() == pytest.approx(expected, rel=1e-10)
+
+
+def test_samples_follow_the_predicted_gaussian():
+    params = torch.tensor([1.0, -2.0, np.log(0.5), np.log(2.0), np.arctanh(-0.7)], dtype=torch.float64)
+    g = torch.Generator().manual_seed(0)
+    x = sample_bivariate(params, 20000, g).numpy()
+    assert x.shape == (20000, 2)
+    np.testing.assert_allclose(x.mean(0), [1.0, -2.0], atol=0.05)
+    cov = np.cov(x.T)
+    np.testing.assert_allclose(cov, [[0.25, -0.7], [-0.7, 4.0]], atol=0.1)
+
+
+def test_position_error_is_cumulative_displacement_error():
+    X = torch.zeros(1, 4, 1, 2)
+    pred = X.clone()
+    pred[0, 1, 0, 0] = 1.0  # one step 1 m too far along x: every later position is off by 1 m
+    np.testing.assert_allclose(position_errors(pred, X)[0, :, 0].numpy(), [0.0, 1.0, 1.0, 1.0])
+
+
+# -- network --------------------------------------------------------------------------------
+def test_network_output_shapes_and_absent_latent_zero():
+    frames = _frames(n_episodes=1)
+    batch = gather(frames, window_starts(frames)[:6])
+    X = torch.from_numpy(batch.X)
+    present = torch.from_numpy(batch.vehicle_mask)
+    present[0, 1] = False
+    params, latent = STGAENet(WINDOW)(X, present)
+    assert params.shape == latent.shape == (6, WINDOW, 2, 5)
+    assert torch.isfinite(params).all()
+    assert torch.all(latent[0, :, 1] == 0)
+
+
+def test_one_sgd_step_lowers_the_loss_on_a_fixed_batch(train_frames):
+    det = STGAE(train={"progress": False})
+    x = to_tensors(gather(train_frames, window_starts(train_frames)[:32]))
+    det.module.train()
+    opt = torch.optim.SGD(det.module.parameters(), lr=det.train_config.lr)
+    before = det.loss(det.module, x)
+    opt.zero_grad()
+    before.backward()
+    opt.step()
+    after = det.loss(det.module, x)
+    assert torch.isfinite(before) and after.item() < before.item() - 1e-3
+
+
+def test_loss_ignores_absent_agents(train_frames):
+    det = STGAE(train={"progress": False})
+    batch = gather(train_frames, window_starts(train_frames)[:4])
+    x = to_tensors(batch)
+    det.module.eval()
+    with torch.no_grad():
+        base = det.loss(det.module, x)
+        x.vehicle_mask[:, 1] = False
+        x.X[:, :, 1] = 0.0
+        lone = det.loss(det.module, x)
+        x.X[:, :, 1] = 1e3  # garbage in an absent slot must not matter
+        assert det.loss(det.module, x).item() == pytest.approx(lone.item(), rel=1e-6)
+    assert lone.item() != pytest.approx(base.item())
+
+
+# -- detectors ------------------------------------------------------------------------------
+def test_batchnorm_recalibrated_after_fit(stgae, train_frames):
+    """Eval-mode statistics equal the train set's (one eval batch here), so both modes agree."""
+    x = to_tensors(gather(train_frames, window_starts(train_frames)))
+    with torch.no_grad():
+        eval_loss = stgae.loss(stgae.module.eval(), x).item()
+        train_loss = stgae.loss(stgae.module.train(), x).item()
+    stgae.module.eval()
+    assert eval_loss == pytest.approx(train_loss, rel=1e-3, abs=1e-3)
+
+
+def test_detector_output_shapes_and_absent_nan(stgae, stgae_kde, train_frames):
+    batch = gather(train_frames, window_starts(train_frames)[:5])
+    batch.vehicle_mask[0, 1] = False
+    for det in (stgae, stgae_kde):
+        e = det.window_errors(batch)
+        assert e.shape == (5, WINDOW, 2)
+        assert np.isnan(e[0, :, 1]).all() and np.isfinite(np.delete(e.reshape(5, -1), 0, axis=0)).all()
+        assert det.score_vehicles(train_frames).shape == (len(train_frames), 2)
+        assert det.decision_function(train_frames).shape == (len(train_frames),)
+    assert stgae_kde.n_train_codes == len(window_starts(train_frames)) * WINDOW * 2
+
+
+def test_stgae_offline_score_is_max_over_samples_of_window_mean(stgae):
+    frames = _frames(n_episodes=1, steps=WINDOW + 3, seed=2)
+    starts = window_starts(frames)
+    with torch.no_grad():
+        e = stgae.sample_errors(stgae.module.eval(), to_tensors(gather(frames, starts)), stgae._generator()).numpy()
+    K = e.shape[0]
+    expected = np.zeros((len(frames), 2))
+    for f in range(len(frames)):
+        hits = [(w, f - s) for w, s in enumerate(starts) if 0 <= f - s < WINDOW]
+        per_sample = np.mean([e[:, w, t] for w, t in hits], axis=0)  # (K, N)
+        expected[f] = per_sample.max(axis=0)
+    assert K == 20
+    np.testing.assert_allclose(stgae.score_vehicles(frames), expected, rtol=1e-5)
+
+
+def test_kde_scores_an_abrupt_lateral_jump_higher_and_locally(stgae_kde):
+    normal = stgae_kde.score_vehicles(_frames(n_episodes=1, seed=1))
+    jump = stgae_kde.score_vehicles(_frames(n_episodes=1, seed=1, jump_at=15))
+    assert jump[15, 0] > np.nanmax(normal)
+    # the same episode but for one displacement: the code at step t sees steps t-1..t+1 only
+    far = np.r_[0:14, 17:len(normal)]
+    np.testing.assert_allclose(jump[far], normal[far], rtol=1e-6)
+
+
+@pytest.mark.parametrize("which", ["stgae", "stgae_kde"])
+def test_save_load_gives_identical_scores(which, request, tmp_path):
+    det = request.getfixturevalue(which)
+    frames = _frames(n_episodes=1, seed=3, jump_at=12)
+    det.save(tmp_path / "model.pt")
+    loaded = load_detector(tmp_path / "model.pt")
+    assert type(loaded) is type(det) and loaded.threshold_ == det.threshold_
+    np.testing.assert_array_equal(loaded.score_vehicles(frames), det.score_vehicles(frames))
+    np.testing.assert_array_equal(loaded.causal_vehicle_scores(frames), det.causal_vehicle_scores(frames))
