@@ -49,13 +49,16 @@ class Detector(ABC):
         self.threshold_: float | None = None
 
     # -- training -----------------------------------------------------------------------
-    def fit(self, train: FrameTensors, val: FrameTensors | None = None) -> Detector:
-        """Fit on normal frames, then set ``threshold_`` from the validation frames (or train)."""
-        self._fit(train, val)
+    def fit(self, train: FrameTensors, val: FrameTensors | None = None, **options: Any) -> Detector:
+        """Fit on normal frames, then set ``threshold_`` from the validation frames (or train).
+
+        ``options`` go to :meth:`_fit` (torch models: ``on_epoch_end``, ``resume``).
+        """
+        self._fit(train, val, **options)
         self.set_threshold(val if val is not None else train)
         return self
 
-    def _fit(self, train: FrameTensors, val: FrameTensors | None) -> None:
+    def _fit(self, train: FrameTensors, val: FrameTensors | None, **options: Any) -> None:
         """Train the model; untrained detectors (CVM) keep this no-op."""
 
     def set_threshold(self, normal: FrameTensors, false_alarm_rate: float | None = None) -> float:

@@ -28,11 +28,13 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from saber_sim.models.torch_base import ModelConfig, TorchDetector, WindowTensors, l2, masked_mean
+from saber_sim.features import WindowBatch
+from saber_sim.models.torch_base import ModelConfig, TorchDetector, WindowTensors, l2, masked_mean, to_tensors
 
 MIN_SIGMA = 1e-4  #: floor of every latent standard deviation [scaled units]
 PROPAGATIONS = ("koopman", "mlp", "lstm")
@@ -337,6 +339,13 @@ class SaberDetector(TorchDetector):
             err = l2(out.x_pred * cfg.x_scale, target)
         err = F.pad(err, (1, 0), value=math.nan)  # step 0 has no prediction
         return err.transpose(1, 2)
+
+    def window_latents(self, batch: WindowBatch) -> np.ndarray:
+        """Propagated latent mean of each vehicle at each window's last step, ``(B, N, j)`` (the paper's Fig. 5a)."""
+        self.module.eval()
+        with torch.no_grad():
+            out = self.module(to_tensors(batch, self.device))
+        return out.mu_next[:, :, -1].to("cpu", torch.float64).numpy()
 
 
 class SaberVAE(SaberDetector):

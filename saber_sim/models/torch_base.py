@@ -146,23 +146,6 @@ class TorchDetector(Detector):
         raise NotImplementedError
 
     # -- training -----------------------------------------------------------------------
-    def fit(
-        self,
-        train: FrameTensors,
-        val: FrameTensors | None = None,
-        *,
-        on_epoch_end: EpochCallback | None = None,
-        resume: dict[str, Any] | None = None,
-    ) -> TorchDetector:
-        """Train on normal frames, keep the best weights, then set ``threshold_`` (val, else train).
-
-        The best weights are those with the lowest validation loss (train loss without ``val``).
-        ``resume`` is a :meth:`training_state` dict; ``on_epoch_end`` runs after every epoch.
-        """
-        self._fit(train, val, on_epoch_end=on_epoch_end, resume=resume)
-        self.set_threshold(val if val is not None else train)
-        return self
-
     def _fit(
         self,
         train: FrameTensors,
@@ -170,6 +153,10 @@ class TorchDetector(Detector):
         on_epoch_end: EpochCallback | None = None,
         resume: dict[str, Any] | None = None,
     ) -> None:
+        """Train, keeping the weights of the lowest validation loss (train loss without ``val``).
+
+        ``resume`` is a :meth:`training_state` dict; ``on_epoch_end`` runs after every epoch.
+        """
         cfg = self.train_config
         starts = window_starts(train, self.window)
         if len(starts) == 0:
