@@ -2,7 +2,7 @@
 
     python benchmarks/calibrate.py [--seeds 0 1 2] [--grid default]
 
-For each candidate (intensity range, behaviour-duration range) of the ``maad`` preset, the
+For each candidate (intensity range, scale of the behaviours' durations) of the ``maad`` preset, the
 test split is generated for three data seeds and scored with MAAD's constant-velocity
 model; the script prints CVM's overall AUROC and wrong-way AUROC (mean and spread over the
 seeds) and the abnormal share of frames. Normal traffic is not swept: it is fixed by the
@@ -24,7 +24,7 @@ from saber_sim.models.cvm import CVM
 from saber_sim.scoring import score_table
 
 INTENSITIES = [(0.0, 0.6), (0.3, 1.0), (0.6, 1.0)]
-DURATIONS = [(1.0, 2.4), (1.6, 3.6), (3.0, 6.0)]
+DURATION_SCALES = [0.5, 1.0, 1.5]  # [] times each behaviour's own duration range
 
 
 def cvm_metrics(preset, seed: int) -> dict:
@@ -49,17 +49,17 @@ def main() -> None:
     ap.add_argument("--frozen-only", action="store_true", help="only the preset as published (its CVM table)")
     args = ap.parse_args()
     base = get_preset(args.preset)
-    grid = [(base.intensity, base.behaviour_duration)] if args.frozen_only else list(itertools.product(INTENSITIES, DURATIONS))
+    grid = [(base.intensity, base.duration_scale)] if args.frozen_only else list(itertools.product(INTENSITIES, DURATION_SCALES))
     rows = []
     for intensity, duration in grid:
-        preset = customise(base, intensity=intensity, behaviour_duration=duration)
+        preset = customise(base, intensity=intensity, duration_scale=duration)
         per_seed = pd.DataFrame([cvm_metrics(preset, s) for s in args.seeds])
-        frozen = intensity == base.intensity and duration == base.behaviour_duration
-        rows.append({"intensity": intensity, "duration_s": duration, "frozen": frozen,
+        frozen = intensity == base.intensity and duration == base.duration_scale
+        rows.append({"intensity": intensity, "duration_scale": duration, "frozen": frozen,
                      **{f"{k}_mean": per_seed[k].mean() for k in per_seed},
                      **{f"{k}_std": per_seed[k].std(ddof=1) for k in per_seed}})
         r = rows[-1]
-        print(f"intensity {intensity}, duration {duration} s{' (preset)' if frozen else ''}: "
+        print(f"intensity {intensity}, duration x{duration}{' (preset)' if frozen else ''}: "
               f"CVM AUROC {r['auroc_mean']:.3f} ± {r['auroc_std']:.3f}, wrong-way {r['wrong_way_mean']:.3f} ± "
               f"{r['wrong_way_std']:.3f}, AUPR-Abn {r['aupr_abnormal_mean']:.3f}, abnormal share "
               f"{r['abnormal_share_mean']:.3f}", flush=True)

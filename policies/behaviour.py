@@ -54,6 +54,8 @@ class Behaviour:
     duration_range: ClassVar[tuple[float, float]] = (2.0, 4.0)
     #: whether the behaviour stays in control until the episode ends (e.g. wrong-way)
     until_end: ClassVar[bool] = False
+    #: [s] latest sensible onset, for behaviours bound to a manoeuvre early in the scene (None: any)
+    latest_onset: ClassVar[float | None] = None
 
     def __init__(self, intensity: float, onset: float, duration: float, rng: np.random.Generator) -> None:
         if not 0.0 <= intensity <= 1.0:

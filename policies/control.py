@@ -4,6 +4,7 @@ from __future__ import annotations
 import numpy as np
 from highway_env import utils
 from highway_env.road.lane import AbstractLane
+from highway_env.road.road import LaneIndex, RoadNetwork
 from highway_env.vehicle.kinematics import Vehicle
 
 TAU_PURSUIT = 0.1  # [s] look-ahead time of the heading reference
@@ -41,3 +42,18 @@ def steering_for_heading(vehicle: Vehicle, heading_ref: float) -> float:
 def speed_toward(vehicle: Vehicle, target_speed: float, gain: float = 1 / 0.6, limit: float = 6.0) -> float:
     """Proportional acceleration command [m/s2] towards ``target_speed`` [m/s], bounded by ``limit``."""
     return float(np.clip(gain * (target_speed - vehicle.speed), -limit, limit))
+
+
+def lane_by_position(network: RoadNetwork, position: np.ndarray) -> LaneIndex:
+    """Index of the lane a position occupies, by position alone (highway-env's ``AbstractLane.distance``).
+
+    Unlike ``RoadNetwork.get_closest_lane_index`` there is no heading term, which would put a
+    wrong-way car near the divider on the other carriageway. ``saber_sim.lanes.LaneGraph``
+    computes the same distance vectorised over vehicles.
+    """
+    return min(lane_indexes(network), key=lambda ix: network.get_lane(ix).distance(position))
+
+
+def lane_indexes(network: RoadNetwork) -> list[LaneIndex]:
+    """Every lane index of a road network, in graph order."""
+    return [(a, b, i) for a, to in network.graph.items() for b, lanes in to.items() for i in range(len(lanes))]

@@ -21,6 +21,8 @@ import numpy as np
 from highway_env.road.lane import AbstractLane, StraightLane
 from highway_env.road.road import LaneIndex, RoadNetwork
 
+from policies.control import lane_indexes
+
 BLOCK = 5.0  #: b, lane block length [m]
 
 
@@ -45,9 +47,7 @@ class LaneGraph:
             raise ValueError(f"lane block length must be > 0, got {block}")
         self.network = network
         self.block = block
-        self.indexes: list[LaneIndex] = [
-            (a, b, i) for a, to in network.graph.items() for b, lanes in to.items() for i in range(len(lanes))
-        ]
+        self.indexes: list[LaneIndex] = lane_indexes(network)
         self.lanes: list[AbstractLane] = [network.get_lane(ix) for ix in self.indexes]
         self._row = {ix: k for k, ix in enumerate(self.indexes)}
         n_on_edge = {(a, b): len(lanes) for a, to in network.graph.items() for b, lanes in to.items()}

@@ -81,3 +81,12 @@ def test_vectorised_nodes_equal_one_by_one(graph):
 def test_invalid_block_is_rejected():
     with pytest.raises(ValueError, match="block"):
         LaneGraph(build_network(RoadGeometry()), block=0.0)
+
+
+def test_vectorised_lookup_agrees_with_the_scalar_one_behaviours_use(graph):
+    from policies.control import lane_by_position
+
+    rng = np.random.default_rng(1)
+    pos = np.column_stack([rng.uniform(-20, 1020, 200), rng.uniform(-15, 15, 200)])
+    rows = graph.occupied(pos)
+    assert [graph.indexes[r] for r in rows] == [lane_by_position(graph.network, p) for p in pos]

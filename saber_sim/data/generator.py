@@ -60,10 +60,13 @@ def scene_config(preset: Preset, behaviour: str, rng: np.random.Generator) -> di
     cls = get_behaviour(behaviour)
     layout = cls.layouts[int(rng.integers(len(cls.layouts)))]
     intensity = float(rng.uniform(*preset.intensity))
-    active = float(rng.uniform(*preset.behaviour_duration))
+    active = float(rng.uniform(*(preset.behaviour_duration or cls.duration_range))) * preset.duration_scale
     tail = 0.0 if cls.until_end else float(rng.uniform(*preset.tail))
-    total = float(rng.uniform(*preset.episode_duration))
-    onset = max(preset.min_onset, total - active - tail)
+    earliest, latest = preset.onset
+    onset = float(rng.uniform(earliest, min(latest, max(earliest, cls.latest_onset or latest))))
+    shortest, longest = preset.episode_duration
+    active = min(active, longest - onset - tail)  # the episode must fit its length range
+    tail = max(tail, shortest - onset - active)
     return {"duration": onset + active + tail,
             "scene": {"layout": layout, "behaviour": behaviour, "intensity": intensity, "onset": onset,
                       "behaviour_duration": active}}

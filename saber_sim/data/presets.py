@@ -26,10 +26,12 @@ class Preset:
     test_per_class: int  # anomaly episodes per behaviour in the test split
     behaviours: tuple[str, ...] = MAAD_CLASSES
     intensity: tuple[float, float] = (0.3, 1.0)  # [] drawn uniformly per anomaly episode
-    behaviour_duration: tuple[float, float] = (1.6, 3.6)  # [s] abnormal part of an anomaly episode
+    #: [s] range of the behaviour's active part; None uses each behaviour's own ``duration_range``
+    behaviour_duration: tuple[float, float] | None = None
+    duration_scale: float = 1.0  # [] multiplies the drawn active duration
     episode_duration: tuple[float, float] = (5.0, 25.4)  # [s] 25-127 steps at 5 Hz
-    min_onset: float = 2.0  # [s] earliest anomaly onset
-    tail: tuple[float, float] = (0.4, 6.0)  # [s] normal driving after a finite behaviour ends
+    onset: tuple[float, float] = (3.0, 14.0)  # [s] anomaly onset range (capped by a behaviour's latest_onset)
+    tail: tuple[float, float] = (1.0, 8.0)  # [s] normal driving after a finite behaviour ends
     background_vehicles: int = 0
     background_range: float = 400.0  # [m]
     simulation_frequency: int = 15  # [Hz]
@@ -57,6 +59,12 @@ class Preset:
             raise ValueError(f"intensity range must satisfy 0 <= low <= high <= 1, got {self.intensity}")
         if not 0 < self.episode_duration[0] <= self.episode_duration[1]:
             raise ValueError(f"episode_duration must be a positive (low, high) range, got {self.episode_duration}")
+        if self.duration_scale <= 0 or (self.behaviour_duration is not None and not 0 < self.behaviour_duration[0]
+                                        <= self.behaviour_duration[1]):
+            raise ValueError(f"behaviour durations must be positive, got {self.behaviour_duration} x {self.duration_scale}")
+        if not 0 <= self.onset[0] <= self.onset[1] or self.onset[1] + self.tail[1] + 1.0 > self.episode_duration[1]:
+            raise ValueError(f"onset range {self.onset} and tail {self.tail} must leave at least 1 s of anomaly "
+                             f"within the longest episode ({self.episode_duration[1]} s)")
         if self.background_vehicles < 0:
             raise ValueError(f"background_vehicles must be >= 0, got {self.background_vehicles}")
         if self.simulation_frequency < self.policy_frequency or self.simulation_frequency % self.policy_frequency:
@@ -75,12 +83,12 @@ class Preset:
 PRESETS: dict[str, Preset] = {
     p.id: p
     for p in (
-        Preset("maad", 1, train_episodes=80, val_episodes=16, test_normal_episodes=11, test_per_class=5),
+        Preset("maad", 1, train_episodes=80, val_episodes=16, test_normal_episodes=25, test_per_class=5),
         Preset("tiny", 1, train_episodes=6, val_episodes=3, test_normal_episodes=2, test_per_class=1,
-               episode_duration=(5.0, 8.0), tail=(0.4, 1.0)),
+               episode_duration=(5.0, 8.0), onset=(2.0, 3.0), tail=(0.4, 1.0), duration_scale=0.5),
         Preset("traffic", 1, train_episodes=40, val_episodes=8, test_normal_episodes=11, test_per_class=3,
                background_vehicles=28, road=RoadGeometry(length=1600.0), background_range=600.0),
-        Preset("maad4x", 1, train_episodes=320, val_episodes=64, test_normal_episodes=44, test_per_class=20),
+        Preset("maad4x", 1, train_episodes=320, val_episodes=64, test_normal_episodes=100, test_per_class=20),
     )
 }
 #: unversioned names resolve to the latest version
