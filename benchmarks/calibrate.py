@@ -24,7 +24,7 @@ from saber_sim.models.cvm import CVM
 from saber_sim.scoring import score_table
 
 INTENSITIES = [(0.0, 0.6), (0.3, 1.0), (0.6, 1.0)]
-DURATION_SCALES = [0.5, 1.0, 1.5]  # [] times each behaviour's own duration range
+DURATION_SCALES = [0.5, 0.75, 1.0, 1.5]  # [] times each behaviour's own duration range
 
 
 def cvm_metrics(preset, seed: int) -> dict:

@@ -28,7 +28,7 @@ class Preset:
     intensity: tuple[float, float] = (0.3, 1.0)  # [] drawn uniformly per anomaly episode
     #: [s] range of the behaviour's active part; None uses each behaviour's own ``duration_range``
     behaviour_duration: tuple[float, float] | None = None
-    duration_scale: float = 1.0  # [] multiplies the drawn active duration
+    duration_scale: float = 1.0  # [] multiplies the drawn active duration (calibrated per preset)
     episode_duration: tuple[float, float] = (5.0, 25.4)  # [s] 25-127 steps at 5 Hz
     onset: tuple[float, float] = (3.0, 14.0)  # [s] anomaly onset range (capped by a behaviour's latest_onset)
     tail: tuple[float, float] = (1.0, 8.0)  # [s] normal driving after a finite behaviour ends
@@ -83,7 +83,8 @@ class Preset:
 PRESETS: dict[str, Preset] = {
     p.id: p
     for p in (
-        Preset("maad", 1, train_episodes=80, val_episodes=16, test_normal_episodes=25, test_per_class=5),
+        Preset("maad", 1, train_episodes=80, val_episodes=16, test_normal_episodes=25, test_per_class=5,
+               duration_scale=0.75),
         Preset("tiny", 1, train_episodes=6, val_episodes=3, test_normal_episodes=2, test_per_class=1,
                episode_duration=(5.0, 8.0), onset=(2.0, 3.0), tail=(0.4, 1.0), duration_scale=0.5),
         Preset("traffic", 1, train_episodes=40, val_episodes=8, test_normal_episodes=11, test_per_class=3,
