@@ -23,11 +23,12 @@ class Slot:
     lane_id: int  # 0 = next to the divider
     s: float  # [m] along the lane, from its start
     params: DriverParams
+    start_speed: float | None = None  # [m/s] initial speed; None: the desired speed
 
     @property
     def speed(self) -> float:
-        """[m/s] initial speed: the driver's desired speed."""
-        return self.params.desired_speed
+        """[m/s] initial speed."""
+        return self.params.desired_speed if self.start_speed is None else self.start_speed
 
 
 Layout = Callable[[np.random.Generator, RoadGeometry, float, DriverParams, DriverParams], tuple[Slot, Slot]]
@@ -48,25 +49,31 @@ def side_by_side(rng, geo, duration, a, b) -> tuple[Slot, Slot]:
 
 
 def _leader_and_faster_follower(rng, geo, a: DriverParams, b: DriverParams):
+    """A slower leader and a faster follower in the right lane, the follower at or beyond its desired gap.
+
+    The follower starts a little faster than the leader (not at its desired speed), so it
+    neither brakes hard for the gap it starts in nor has passed before the scene begins.
+    """
     d = int(rng.choice([1, -1]))
     lane = geo.lanes_per_direction - 1  # keep right: the slower car is in the right lane
     s = rng.uniform(*START)
-    gap = rng.uniform(30.0, 60.0)
     slow = _with_speed(b, min(b.desired_speed, a.desired_speed) - rng.uniform(0.0, 1.0))
     fast = _with_speed(a, slow.desired_speed + rng.uniform(3.0, 6.0))
-    return d, lane, s, gap, fast, slow
+    start = slow.desired_speed + rng.uniform(0.0, 2.0)
+    gap = (fast.jam_gap + fast.time_headway * start) * rng.uniform(1.1, 1.8)
+    return d, lane, s, gap, fast, slow, start
 
 
 def overtake(rng, geo, duration, a, b) -> tuple[Slot, Slot]:
     """The subject, faster, closes in from behind in the right lane and overtakes on the left."""
-    d, lane, s, gap, fast, slow = _leader_and_faster_follower(rng, geo, a, b)
-    return Slot(d, lane, s, fast), Slot(d, lane, s + gap, slow)
+    d, lane, s, gap, fast, slow, start = _leader_and_faster_follower(rng, geo, a, b)
+    return Slot(d, lane, s, fast, start), Slot(d, lane, s + gap, slow)
 
 
 def overtaken(rng, geo, duration, a, b) -> tuple[Slot, Slot]:
     """The subject drives slower in the right lane and its partner overtakes it."""
-    d, lane, s, gap, fast, slow = _leader_and_faster_follower(rng, geo, a, b)
-    return Slot(d, lane, s + gap, slow), Slot(d, lane, s, fast)
+    d, lane, s, gap, fast, slow, start = _leader_and_faster_follower(rng, geo, a, b)
+    return Slot(d, lane, s + gap, slow), Slot(d, lane, s, fast, start)
 
 
 def following(rng, geo, duration, a, b) -> tuple[Slot, Slot]:
@@ -80,7 +87,7 @@ def following(rng, geo, duration, a, b) -> tuple[Slot, Slot]:
     follow = replace(a, desired_speed=float(lead.desired_speed + rng.uniform(5.0, 8.0)),
                      lane_change_gain=float("inf"))
     gap = a.jam_gap + follow.time_headway * lead.desired_speed * rng.uniform(1.0, 1.3)
-    return Slot(d, lane, s, follow), Slot(d, lane, s + gap, lead)
+    return Slot(d, lane, s, follow, lead.desired_speed), Slot(d, lane, s + gap, lead)
 
 
 def _oncoming(rng, geo, duration, a, b, partner_lane: int) -> tuple[Slot, Slot]:

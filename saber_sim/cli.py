@@ -153,6 +153,36 @@ def cmd_evaluate(args) -> int:
     return 0
 
 
+def _add_stress(sub) -> None:
+    p = sub.add_parser("stress", help="score a trained run on new episodes of a plug-in anomaly type")
+    p.add_argument("--checkpoint", required=True,
+                   help="run folder or checkpoint.pt (its stored dataset config sets the scenes)")
+    p.add_argument("--anomaly", required=True, metavar="MODULE:CLASS",
+                   help="behaviour class, e.g. policies.extra_anomalies:SuddenBraking (the current folder is searched)")
+    p.add_argument("--episodes", type=int, default=50, help="anomaly episodes (default: 50)")
+    p.add_argument("--normal-episodes", type=int,
+                   help="normal episodes (default: the training preset's test-split share, maad-v1: 25 per 55)")
+    p.add_argument("--seed", type=int, default=0, help="episode seed (streams apart from any dataset's)")
+    p.add_argument("--intensity", type=float, nargs=2, metavar=("LOW", "HIGH"),
+                   help="intensity range in [0, 1] (default: the training preset's)")
+    p.add_argument("--out", help="folder for metrics.json, metrics.md and scores.parquet")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=cmd_stress)
+
+
+def cmd_stress(args) -> int:
+    from saber_sim.stress import stress_markdown, stress_test
+
+    if str(Path.cwd()) not in sys.path:  # plug-in modules in the current folder, as with `python -m`
+        sys.path.insert(0, str(Path.cwd()))
+    report = stress_test(args.checkpoint, args.anomaly, episodes=args.episodes, normal_episodes=args.normal_episodes,
+                         seed=args.seed, out=args.out, intensity=args.intensity, progress=not args.no_progress)
+    print(stress_markdown(report))
+    if args.out:
+        print(f"outputs in {args.out}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="saber-sim", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -160,6 +190,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_render(sub)
     _add_train(sub)
     _add_evaluate(sub)
+    _add_stress(sub)
     return parser
 
 

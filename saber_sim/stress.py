@@ -1,0 +1,263 @@
+"""Stress-test a trained detector on a new anomaly type, given as a behaviour plug-in.
+
+A plug-in is a :class:`~policies.behaviour.Behaviour` subclass in any importable module,
+named by its spec ``"package.module:ClassName"`` (examples: :mod:`policies.extra_anomalies`).
+:func:`load_behaviour` imports, validates and registers it; :func:`stress_test` generates
+seeded episodes of it mixed with normal ones from the generation config stored in the
+checkpoint (so scenes follow the training distribution), scores them with the trained
+detector, unchanged, and reports the paper's metrics: AUROC, AUPR-Abnormal, AUPR-Normal,
+FPR@95%TPR and AUROC per intensity bin. Further report sections (closed-loop figures, for
+instance) plug in through :data:`REPORT_SECTIONS`.
+"""
+from __future__ import annotations
+
+import importlib
+import json
+import math
+import re
+from collections.abc import Callable
+from dataclasses import dataclass, fields
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from envs.layouts import LAYOUTS
+from envs.road import RoadGeometry
+from policies.behaviour import REGISTRY, Behaviour, register
+from policies.driver import DriverDistribution
+from saber_sim.data.generator import generate_tables
+from saber_sim.data.presets import Preset, customise
+from saber_sim.evaluation import _plain, _write_parquet, _write_text
+from saber_sim.metrics import INTENSITY_BINS, frame_table, run_metrics, table1, table3, to_markdown
+from saber_sim.models import load_checkpoint, load_detector
+from saber_sim.models.base import Detector
+from saber_sim.scoring import score_table
+from saber_sim.training import CHECKPOINT
+
+FORMAT = "saber-sim-stress-v1"
+SNAKE_CASE = re.compile(r"[a-z][a-z0-9]*(_[a-z0-9]+)*")
+#: high bits of the stress episodes' seed entropy: ``SeedSequence(STRESS_STREAM << 64 | seed)`` never
+#: equals a dataset's ``SeedSequence(seed)`` for seeds below 2**64, so no stress episode repeats a training one
+STRESS_STREAM = int.from_bytes(b"stress", "big")
+
+
+# -- plug-ins --------------------------------------------------------------------------------
+def load_behaviour(spec: str) -> type[Behaviour]:
+    """The behaviour class named by ``"package.module:ClassName"``, validated and registered.
+
+    Each problem (malformed spec, import error, missing attribute, not a behaviour, bad
+    name, no ``control``, unknown layouts, bad ``duration_range``, a name taken by another
+    class) is a ValueError of one line naming the spec, the problem and the fix.
+    """
+    import policies.anomalies  # noqa: F401  (the built-ins first, so name clashes show)
+
+    module_name, _, attr = spec.partition(":")
+    if not module_name or not attr or ":" in attr:
+        raise ValueError(f"anomaly spec {spec!r} is malformed; write it as 'package.module:ClassName'")
+    try:
+        module = importlib.import_module(module_name)
+    except ModuleNotFoundError as err:
+        if err.name is not None and (module_name == err.name or module_name.startswith(err.name + ".")):
+            raise ValueError(f"{spec}: cannot import module {module_name!r} ({err}); install it or add its "
+                             "folder to PYTHONPATH") from None
+        raise ValueError(f"{spec}: importing {module_name!r} failed ({err}); install what it imports") from None
+    except Exception as err:  # the plug-in's own code failed on import
+        raise ValueError(f"{spec}: importing {module_name!r} raised {type(err).__name__}: {err}; "
+                         "fix the module") from None
+    obj = module
+    for part in attr.split("."):
+        if not hasattr(obj, part):
+            found = sorted(k for k, v in vars(module).items()
+                           if isinstance(v, type) and issubclass(v, Behaviour) and v.__module__ == module.__name__)
+            raise ValueError(f"{spec}: module {module_name!r} has no attribute {attr!r}; "
+                             f"behaviour classes defined there: {found or 'none'}")
+        obj = getattr(obj, part)
+    cls = _validated(spec, obj)
+    registered = REGISTRY.get(cls.name)
+    if registered is not None and _qualified(registered) != _qualified(cls):
+        raise ValueError(f"{spec}: behaviour name {cls.name!r} is taken by {_qualified(registered)}; "
+                         "give the class another name")
+    return register(cls)
+
+
+def _qualified(cls: type) -> str:
+    return f"{cls.__module__}.{cls.__qualname__}"
+
+
+def _validated(spec: str, obj) -> type[Behaviour]:
+    """``obj`` if it is a usable behaviour class, else the ValueError of :func:`load_behaviour`."""
+    if not (isinstance(obj, type) and issubclass(obj, Behaviour)) or obj is Behaviour:
+        raise ValueError(f"{spec}: {obj!r} is not a Behaviour subclass; subclass policies.behaviour.Behaviour")
+    name = obj.name
+    if not isinstance(name, str) or not SNAKE_CASE.fullmatch(name) or name == "normal":
+        raise ValueError(f"{spec}: name must be a snake_case string other than 'normal', got {name!r}; "
+                         f"set e.g. name = {re.sub(r'(?<!^)(?=[A-Z])', '_', obj.__name__).lower()!r}")
+    if obj.control is Behaviour.control:
+        raise ValueError(f"{spec}: {obj.__name__} does not implement control(driver); return "
+                         "{'steering': rad, 'acceleration': m/s2} (or None to drive normally)")
+    layouts = obj.layouts
+    if not isinstance(layouts, (tuple, list)) or not layouts:
+        raise ValueError(f"{spec}: layouts must be a non-empty tuple of layout names, got {layouts!r}; "
+                         f"e.g. layouts = ('following',), from {sorted(LAYOUTS)}")
+    bad = [x for x in layouts if x not in LAYOUTS]
+    if bad:
+        raise ValueError(f"{spec}: unknown layouts {bad}; choose from {sorted(LAYOUTS)}")
+    rng = obj.duration_range
+    ok = (isinstance(rng, (tuple, list)) and len(rng) == 2 and all(isinstance(x, (int, float)) for x in rng)
+          and all(math.isfinite(x) for x in rng) and 0 < rng[0] <= rng[1])
+    if not ok:
+        raise ValueError(f"{spec}: duration_range must be (low, high) seconds with 0 < low <= high, got {rng!r}")
+    return obj
+
+
+# -- generation config -----------------------------------------------------------------------
+def preset_from_config(config: dict) -> Preset:
+    """Rebuild a :class:`Preset` from a dataset meta's ``"config"`` (JSON: lists for tuples, dicts for parts)."""
+    unknown = sorted(set(config) - {f.name for f in fields(Preset)})
+    if unknown:
+        raise ValueError(f"generation config has unknown fields {unknown}; it comes from another saber-sim version")
+    kw = _tuples(config)
+    kw["road"] = RoadGeometry(**_tuples(config.get("road", {})))
+    kw["drivers"] = DriverDistribution(**_tuples(config.get("drivers", {})))
+    return Preset(**kw)
+
+
+def _tuples(d: dict) -> dict:
+    return {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
+
+
+def default_normal_episodes(preset: Preset, episodes: int) -> int:
+    """Normal episodes to mix with ``episodes`` anomaly ones: the training preset's test share.
+
+    The preset's test split has ``test_normal_episodes`` per ``test_per_class * len(behaviours)``
+    anomaly episodes (maad-v1: 25 per 55); the stress set keeps that ratio (rounded, at
+    least 1), so its frame balance and AUPRs compare with the test split's. A preset
+    without anomaly test episodes gives ``episodes``.
+    """
+    anomalies = preset.test_per_class * len(preset.behaviours)
+    if anomalies == 0:
+        return episodes
+    return max(1, round(episodes * preset.test_normal_episodes / anomalies))
+
+
+def stress_preset(base: Preset, behaviour: str, episodes: int, normal_episodes: int,
+                  intensity: tuple[float, float] | None = None) -> Preset:
+    """``base`` with only test episodes: ``normal_episodes`` normal, ``episodes`` of ``behaviour``."""
+    if episodes < 1 or normal_episodes < 0:
+        raise ValueError(f"need episodes >= 1 and normal episodes >= 0, got {episodes} and {normal_episodes}")
+    return customise(base, train_episodes=0, val_episodes=0, test_normal_episodes=normal_episodes,
+                     test_per_class=episodes, behaviours=(behaviour,),
+                     intensity=tuple(intensity) if intensity is not None else None)
+
+
+def episode_entropy(seed: int) -> int:
+    """Root entropy of the stress episodes' ``SeedSequence`` (see :data:`STRESS_STREAM`)."""
+    if not 0 <= seed < 2**64:
+        raise ValueError(f"seed must be in [0, 2**64), got {seed}")
+    return STRESS_STREAM << 64 | seed
+
+
+# -- the stress test --------------------------------------------------------------------------
+@dataclass(frozen=True)
+class StressRun:
+    """A stress run's inputs and generated data, handed to each of :data:`REPORT_SECTIONS`."""
+
+    checkpoint: Path
+    detector: Detector
+    behaviour: type[Behaviour]
+    preset: Preset  # the training preset with this behaviour's test episodes only
+    entropy: int  # root of the episodes' SeedSequence (generate_tables' seed)
+    episodes: pd.DataFrame  # the generated test episodes, dataset schema
+    scores: pd.DataFrame  # episode_id, t, score, label, behavior, intensity per frame
+
+
+#: extra report sections by key: each maps the run to a JSON-ready dict (e.g. closed-loop figures)
+REPORT_SECTIONS: dict[str, Callable[[StressRun], dict]] = {}
+
+
+def stress_test(checkpoint: str | Path, behaviour_spec: str, episodes: int = 50, normal_episodes: int | None = None,
+                seed: int = 0, out: str | Path | None = None, intensity: tuple[float, float] | None = None,
+                progress: bool = False) -> dict:
+    """Score the run at ``checkpoint`` on new episodes of the plug-in ``behaviour_spec``; returns the report.
+
+    ``episodes`` anomaly episodes and ``normal_episodes`` normal ones (default:
+    :func:`default_normal_episodes`) are generated from the checkpoint's stored generation
+    config with the plug-in as the only class and its intensity drawn from ``intensity``
+    (default: the config's range); the episode streams come from :func:`episode_entropy`
+    of ``seed``, and ``progress`` shows a bar over them. The report (also
+    ``out/metrics.json``; ``out/metrics.md`` is :func:`stress_markdown` of it and
+    ``out/scores.parquet`` the labelled frame scores) holds the paper's metrics (fractions),
+    the frame counts, the AUROC per intensity bin and one entry per :data:`REPORT_SECTIONS`.
+    """
+    path = Path(checkpoint) / CHECKPOINT if Path(checkpoint).is_dir() else Path(checkpoint)
+    ckpt = load_checkpoint(path)
+    if not ckpt.get("complete", True):
+        raise ValueError(f"{path} is an unfinished training run; finish it with train.py --resume")
+    meta = ckpt.get("dataset")
+    if not meta or "config" not in meta:
+        raise ValueError(f"{path} stores no dataset generation config; train it with train.py on a generated dataset")
+    cls = load_behaviour(behaviour_spec)
+    base = preset_from_config(meta["config"])
+    normal = default_normal_episodes(base, episodes) if normal_episodes is None else normal_episodes
+    preset = stress_preset(base, cls.name, episodes, normal, intensity)
+    entropy = episode_entropy(seed)
+    try:
+        test = generate_tables(preset, entropy, progress=progress)["test"]
+    except ValueError as err:
+        raise ValueError(f"{behaviour_spec}: generating its episodes failed: {err}") from err
+    detector = load_detector(path)
+    frames, _ = score_table(detector, test, float(meta["dt"]))
+    labels = frame_table(test)
+    run = {"model": detector.name, "seed": int(ckpt.get("seed", 0))}
+    try:
+        results = run_metrics(labels, frames.assign(**run))
+    except ValueError as err:
+        raise ValueError(f"{behaviour_spec}: no metrics on its episodes: {err}") from err
+    overall = results["overall"].iloc[0]
+    scores = labels.merge(frames, on=["episode_id", "t"], how="left").assign(**run)
+    report = {
+        "format": FORMAT,
+        "checkpoint": str(path),
+        **run,
+        "trained_on": {k: meta.get(k) for k in ("preset", "preset_name", "preset_version", "seed", "content_hash")},
+        "behaviour": {"spec": behaviour_spec, "name": cls.name, "class": _qualified(cls), "layouts": list(cls.layouts),
+                      "intensity": list(preset.intensity)},
+        "generation": {"seed": seed, "entropy": str(entropy), "anomaly_episodes": episodes, "normal_episodes": normal,
+                       "normal_episodes_default": normal_episodes is None, "config": preset.to_dict()},
+        "metrics": {k: overall[k] for k in ("auroc", "aupr_abnormal", "aupr_normal", "fpr95")},
+        "frames": {k: overall[f"n_{k}"] for k in ("normal", "abnormal", "ignore", "unscored")},
+        "per_intensity": results["intensity"][["group", "auroc", "n_abnormal"]].to_dict("records"),
+    }
+    stress = StressRun(path, detector, cls, preset, entropy, test, scores)
+    report.update({key: section(stress) for key, section in REPORT_SECTIONS.items()})
+    report = _plain(report)
+    if out is not None:
+        out = Path(out)
+        out.mkdir(parents=True, exist_ok=True)
+        _write_text(out / "metrics.json", json.dumps(report, indent=2, allow_nan=False) + "\n")
+        _write_text(out / "metrics.md", stress_markdown(report))
+        _write_parquet(out / "scores.parquet", scores)
+    return report
+
+
+def stress_markdown(report: dict) -> str:
+    """The report as Markdown: a heading, the paper's Table 1 row and the AUROC per intensity bin (percent)."""
+    run = {"model": report["model"], "seed": report["seed"]}
+    b, g, data = report["behaviour"], report["generation"], report["trained_on"]
+    lo, hi = b["intensity"]
+    head = (f"## Stress test: {b['name']} ({b['spec']})\n\n"
+            f"{report['model']} (seed {report['seed']}) trained on {data['preset']} "
+            f"(content {str(data['content_hash'])[:12]}); {g['anomaly_episodes']} {b['name']} + "
+            f"{g['normal_episodes']} normal episodes, seed {g['seed']}, intensity {lo:g}-{hi:g}; frames: "
+            + ", ".join(f"{v} {k}" for k, v in report["frames"].items()) + "\n\n")
+    overall = pd.DataFrame([{**run, **{k: _nan(v) for k, v in report["metrics"].items()}}])
+    intensity = pd.DataFrame(report["per_intensity"], columns=["group", "auroc", "n_abnormal"]).assign(**run)
+    intensity["auroc"] = intensity["auroc"].map(_nan)
+    return (head + to_markdown(table1(overall)) + "\nAUROC per intensity\n\n"
+            + to_markdown(table3(intensity, order=list(INTENSITY_BINS), average=False)))
+
+
+def _nan(x: float | None) -> float:
+    """A metric from the JSON report (None for undefined) as a float."""
+    return np.nan if x is None else float(x)
