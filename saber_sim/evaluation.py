@@ -21,6 +21,7 @@ import numpy as np
 import pandas as pd
 from sklearn.metrics import roc_curve
 
+from saber_sim.atomic import write_atomic, write_text
 from saber_sim.data.io import dataset_geometry, read_dataset, read_meta
 from saber_sim.features import frame_tensors, gather, window_starts
 from saber_sim.metrics import INTENSITY_BINS, frame_table, join_scores, run_metrics, summarise, table1, table3, to_markdown
@@ -87,13 +88,13 @@ def evaluate(data: str | Path, runs: list[str | Path], out: str | Path, extra_sc
         "per_intensity": results["intensity"].to_dict("records"),
         "summary": _summary_json(results["overall"]),
     }
-    _write_text(out / "metrics.json", json.dumps(_plain(report), indent=2, allow_nan=False) + "\n")
-    _write_text(out / "table1.md", to_markdown(t1))
-    _write_text(out / "table3.md", to_markdown(t3))
-    _write_text(out / "table3_intensity.md", to_markdown(t3i))
+    write_text(out / "metrics.json", json.dumps(plain(report), indent=2, allow_nan=False) + "\n")
+    write_text(out / "table1.md", to_markdown(t1))
+    write_text(out / "table3.md", to_markdown(t3))
+    write_text(out / "table3_intensity.md", to_markdown(t3i))
     labelled = scores.merge(labels[["episode_id", "t", "label", "behavior"]], on=["episode_id", "t"], how="left")
-    _write_parquet(out / "scores.parquet", labelled)
-    _write_parquet(out / "vehicle_scores.parquet", vehicles)
+    write_parquet(out / "scores.parquet", labelled)
+    write_parquet(out / "vehicle_scores.parquet", vehicles)
     if plots:
         write_plots(out, data, test, labels, scores, detectors, episodes)
     return {"table1": t1, "table3": t3, "table3_intensity": t3i, "report": report}
@@ -162,12 +163,12 @@ def _summary_json(overall: pd.DataFrame) -> dict:
             for model in s.index}
 
 
-def _plain(x):
+def plain(x):
     """JSON-ready copy: numpy scalars to Python, NaN/inf to None."""
     if isinstance(x, dict):
-        return {str(k): _plain(v) for k, v in x.items()}
+        return {str(k): plain(v) for k, v in x.items()}
     if isinstance(x, (list, tuple)):
-        return [_plain(v) for v in x]
+        return [plain(v) for v in x]
     if isinstance(x, (np.integer, np.bool_)):
         return x.item()
     if isinstance(x, (float, np.floating)):
@@ -175,16 +176,9 @@ def _plain(x):
     return x
 
 
-def _write_text(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text)
-    tmp.replace(path)
-
-
-def _write_parquet(path: Path, df: pd.DataFrame) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    df.to_parquet(tmp, index=False)
-    tmp.replace(path)
+def write_parquet(path: Path, df: pd.DataFrame) -> Path:
+    """Atomically write a table as parquet."""
+    return write_atomic(path, lambda tmp: df.to_parquet(tmp, index=False))
 
 
 def checkpoint_meta(run: str | Path) -> dict:

@@ -8,8 +8,7 @@ pyplot, no window). The drawing helpers here are shared with :mod:`saber_sim.plo
 from __future__ import annotations
 
 import os
-import uuid
-from collections.abc import Callable, Iterable
+from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -24,6 +23,7 @@ from matplotlib.figure import Figure
 from matplotlib.patches import Patch, Rectangle
 from PIL import Image
 
+from saber_sim.atomic import write_atomic
 from saber_sim.data.schema import ABNORMAL, IGNORE, NORMAL
 
 if TYPE_CHECKING:
@@ -81,19 +81,6 @@ def check_suffix(out_path: str | os.PathLike, allowed: Iterable[str]) -> str:
     if suffix not in allowed:
         raise ValueError(f"unsupported output suffix {suffix or '(none)'!r} for {out_path}; use one of {', '.join(allowed)}")
     return suffix
-
-
-def write_atomic(out_path: str | os.PathLike, write: Callable[[Path], None]) -> Path:
-    """Call `write` on a temporary file beside `out_path`, then move it into place."""
-    out = Path(out_path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.name}.{os.getpid()}-{uuid.uuid4().hex[:8]}.tmp")
-    try:
-        write(tmp)
-        os.replace(tmp, out)
-    finally:
-        tmp.unlink(missing_ok=True)
-    return out
 
 
 def new_figure(width_in: float, height_in: float) -> Figure:

@@ -28,7 +28,8 @@ from policies.behaviour import REGISTRY, Behaviour, register
 from policies.driver import DriverDistribution
 from saber_sim.data.generator import generate_tables
 from saber_sim.data.presets import Preset, customise
-from saber_sim.evaluation import _plain, _write_parquet, _write_text
+from saber_sim.atomic import write_text
+from saber_sim.evaluation import plain, write_parquet
 from saber_sim.metrics import INTENSITY_BINS, frame_table, run_metrics, table1, table3, to_markdown
 from saber_sim.models import load_checkpoint, load_detector
 from saber_sim.models.base import Detector
@@ -231,13 +232,13 @@ def stress_test(checkpoint: str | Path, behaviour_spec: str, episodes: int = 50,
     }
     stress = StressRun(path, detector, cls, preset, entropy, test, scores)
     report.update({key: section(stress) for key, section in REPORT_SECTIONS.items()})
-    report = _plain(report)
+    report = plain(report)
     if out is not None:
         out = Path(out)
         out.mkdir(parents=True, exist_ok=True)
-        _write_text(out / "metrics.json", json.dumps(report, indent=2, allow_nan=False) + "\n")
-        _write_text(out / "metrics.md", stress_markdown(report))
-        _write_parquet(out / "scores.parquet", scores)
+        write_text(out / "metrics.json", json.dumps(report, indent=2, allow_nan=False) + "\n")
+        write_text(out / "metrics.md", stress_markdown(report))
+        write_parquet(out / "scores.parquet", scores)
     return report
 
 

@@ -10,8 +10,6 @@ import hashlib
 import json
 import multiprocessing as mp
 import os
-import shutil
-import tempfile
 from dataclasses import asdict, dataclass
 from importlib import metadata
 from pathlib import Path
@@ -23,6 +21,7 @@ from tqdm.auto import tqdm
 from envs.divided_highway import DividedHighwayEnv
 from envs.layouts import NORMAL_LAYOUTS
 from policies.behaviour import IGNORE_BEFORE, get_behaviour
+from saber_sim.atomic import atomic_dir
 from saber_sim.data.presets import Preset
 from saber_sim.data.recorder import Recorder
 from saber_sim.data.schema import ABNORMAL, IGNORE, NORMAL
@@ -184,8 +183,7 @@ def generate(preset: Preset, seed: int, out: str | os.PathLike, workers: int = 1
     if not os.access(out.parent, os.W_OK):
         raise PermissionError(f"cannot write to {out.parent}; choose a writable --out")
     tables = generate_tables(preset, seed, workers, progress)
-    tmp = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.tmp-"))
-    try:
+    with atomic_dir(out) as tmp:
         hashes = {}
         for split, df in tables.items():
             path = tmp / f"{split}.parquet"
@@ -193,12 +191,6 @@ def generate(preset: Preset, seed: int, out: str | os.PathLike, workers: int = 1
             hashes[f"{split}.parquet"] = hashlib.sha256(path.read_bytes()).hexdigest()
         meta = dataset_meta(preset, seed, tables, hashes)
         (tmp / "meta.json").write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n")
-        if out.exists():
-            shutil.rmtree(out)
-        os.replace(tmp, out)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp)
     return meta
 
 

@@ -30,8 +30,6 @@ from __future__ import annotations
 
 import os
 import re
-import shutil
-import tempfile
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -41,6 +39,7 @@ import pandas as pd
 
 from envs.road import RoadGeometry, build_network
 from policies.behaviour import MAAD_CODES, MAAD_ELSE
+from saber_sim.atomic import atomic_dir
 from saber_sim.data.io import SPLITS
 from saber_sim.data.schema import ABNORMAL, IGNORE, NORMAL, conform
 from saber_sim.lanes import BLOCK, LaneGraph
@@ -101,21 +100,13 @@ def export_maad(tables: dict[str, pd.DataFrame], out_dir: str | os.PathLike, ove
     if out.exists() and not overwrite:
         raise FileExistsError(f"MAAD export {out} exists; pass overwrite=True (--overwrite) or choose another folder")
     scenes = {split: _scene_files(split, df) for split, df in tables.items()}
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.tmp-"))
-    try:
+    with atomic_dir(out) as tmp:
         for split, files in scenes.items():
             if not files:
                 continue
             (tmp / split).mkdir()
             for name, text in files.items():
                 (tmp / split / name).write_text(text)
-        if out.exists():
-            shutil.rmtree(out)
-        os.replace(tmp, out)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp)
     return out
 
 

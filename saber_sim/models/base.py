@@ -14,13 +14,13 @@ simulator. Scores are per vehicle per step; higher means more abnormal.
 from __future__ import annotations
 
 import os
-import tempfile
 from abc import ABC, abstractmethod
 from pathlib import Path
 from typing import Any, ClassVar
 
 import numpy as np
 
+from saber_sim.atomic import write_atomic
 from saber_sim.features import (
     NEIGHBOUR_RADIUS,
     WINDOW,
@@ -145,16 +145,7 @@ def save_checkpoint(ckpt: dict[str, Any], path: str | os.PathLike) -> None:
     """Atomic ``torch.save``: a crash leaves the old file or none, never a partial one."""
     import torch
 
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
-        torch.save(ckpt, tmp)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    write_atomic(path, lambda tmp: torch.save(ckpt, tmp))
 
 
 def load_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
