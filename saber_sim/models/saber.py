@@ -22,6 +22,8 @@ Loss (per window, over observed vehicles only): mean over steps of the Euclidean
 steps 0..T'-2), in scaled units, as the paper writes it (norm, not squared), plus
 ``beta1 * KL(propagated)`` and ``beta2 * KL(current)``, each KL summed over latent dimensions.
 Score: the one-step prediction error ``||X_{t+1} - X_hat_{t+1}||_2`` [m]; step 0 is NaN.
+Online, :class:`SaberStepScorer` scores the last step of one window per step, reusing the
+previous window's embeddings.
 """
 from __future__ import annotations
 
@@ -267,24 +269,38 @@ class SaberNet(nn.Module):
             self.propagate = MLPPropagation(j, cond, E)
         self.f_dec = mlp(j, E, 2)
 
+    def embed(self, x: WindowTensors, steps: slice = slice(None)) -> Tensor:
+        """GRU inputs ``f_e(p_VV_t)`` ``(B, N, S, E)`` of the window steps ``steps``."""
+        cfg = self.cfg
+        X = x.X[:, steps].transpose(1, 2) / cfg.x_scale  # (B, N, S, 2)
+        if self.vv is None:
+            return self.f_e(X)
+        N = X.shape[1]
+        self_key = torch.eye(N, dtype=torch.bool, device=X.device)
+        R = x.R[:, steps].permute(0, 2, 1, 3, 4) / cfg.radius  # (B, N, S, N, 2)
+        return self.f_e(self.vv(X, R, x.R_mask[:, steps].permute(0, 2, 1, 3) | self_key[:, None, :]))
+
+    def recur(self, e: Tensor) -> Tensor:
+        """GRU states ``h`` ``(B, N, S, E)`` of embeddings ``(B, N, S, E)``, from a zero state."""
+        h, _ = self.gru(e.flatten(0, 1))
+        return h.unflatten(0, e.shape[:2])
+
+    def lane_features(self, x: WindowTensors, steps: slice = slice(None)) -> Tensor | None:
+        """``p_LV`` ``(B, N, S, D)`` of the window steps ``steps``; None without lane attention."""
+        if self.lv is None:
+            return None
+        X = x.X[:, steps].transpose(1, 2) / self.cfg.x_scale
+        return self.lv(X, x.L[:, steps].transpose(1, 2) / self.cfg.lane_scale, x.L_mask[:, steps].transpose(1, 2))
+
+    def latents(self, h: Tensor) -> tuple[Tensor, Tensor | None]:
+        """``mu, sigma`` of GRU states (sigma None for a deterministic model)."""
+        sigma = F.softplus(self.f_sigma(h)) + MIN_SIGMA if self.f_sigma is not None else None
+        return self.f_mu(h), sigma
+
     def encode(self, x: WindowTensors) -> tuple[Tensor, Tensor | None, Tensor | None]:
         """Current latents ``mu, sigma`` ``(B, N, T, j)`` and lane features ``p_LV`` ``(B, N, T, D)``."""
-        cfg = self.cfg
-        X = x.X.transpose(1, 2) / cfg.x_scale  # (B, N, T, 2)
-        if self.vv is not None:
-            N = X.shape[1]
-            self_key = torch.eye(N, dtype=torch.bool, device=X.device)
-            R = x.R.permute(0, 2, 1, 3, 4) / cfg.radius  # (B, N, T, N, 2)
-            p_vv = self.vv(X, R, x.R_mask.permute(0, 2, 1, 3) | self_key[:, None, :])
-        else:
-            p_vv = X
-        h, _ = self.gru(self.f_e(p_vv).flatten(0, 1))
-        h = h.unflatten(0, X.shape[:2])
-        sigma = F.softplus(self.f_sigma(h)) + MIN_SIGMA if self.f_sigma is not None else None
-        p_lv = None
-        if self.lv is not None:
-            p_lv = self.lv(X, x.L.transpose(1, 2) / cfg.lane_scale, x.L_mask.transpose(1, 2))
-        return self.f_mu(h), sigma, p_lv
+        mu, sigma = self.latents(self.recur(self.embed(x)))
+        return mu, sigma, self.lane_features(x)
 
     def forward(self, x: WindowTensors, sample: bool = False) -> SaberOutput:
         """``sample``: decode reparameterised samples instead of the means."""
@@ -346,6 +362,60 @@ class SaberDetector(TorchDetector):
         with torch.no_grad():
             out = self.module(to_tensors(batch, self.device))
         return out.mu_next[:, :, -1].to("cpu", torch.float64).numpy()
+
+    def step_scorer(self) -> SaberStepScorer:
+        """A new online scorer of one stream of windows (see :class:`SaberStepScorer`)."""
+        return SaberStepScorer(self)
+
+
+class SaberStepScorer:
+    """Scores the last step of each window of a stream, one window per step, reusing embeddings.
+
+    ``scorer(batch, vehicle_ids, t)`` takes a single window (``B = 1``) ending at step ``t``
+    whose slots hold ``vehicle_ids`` and returns the last step's errors ``(N,)`` [m], equal to
+    ``window_errors(batch)[0, -1]`` to float tolerance. The prediction of step t needs only
+    the GRU over steps t-T'+1..t-1, ``p_LV`` of step t-1 (all steps for the LSTM propagation)
+    and X_t. A step's embedding ``f_e(p_VV)`` depends on its own inputs and on which vehicles
+    the window holds, so while consecutive windows hold the same vehicles in the same slots,
+    only the newest step is embedded; any other window is embedded whole. Models scored by
+    sampling (``score_samples > 0``) are scored by :meth:`~SaberDetector.window_errors`.
+    """
+
+    def __init__(self, detector: SaberDetector) -> None:
+        self.detector = detector
+        self._vehicles: tuple[int, ...] = ()
+        self._t: int | None = None
+        self._embedded: Tensor | None = None  # (1, N, T-1, E) of the last window
+
+    def __call__(self, batch: WindowBatch, vehicle_ids: np.ndarray, t: int) -> np.ndarray:
+        det = self.detector
+        if batch.X.shape[0] != 1:
+            raise ValueError(f"a step scorer takes one window at a time, got a batch of {batch.X.shape[0]}")
+        if det.config.score_samples:
+            return det.window_errors(batch)[0, -1]
+        module: SaberNet = det.module
+        if module.training:
+            module.eval()
+        T = batch.X.shape[1]
+        vehicles = tuple(int(v) for v in vehicle_ids)
+        with torch.inference_mode():
+            x = to_tensors(batch, det.device)
+            if vehicles == self._vehicles and self._t == t - 1 and self._embedded is not None:
+                e = torch.cat([self._embedded[:, :, 1:], module.embed(x, slice(T - 2, T - 1))], dim=2)
+            else:
+                e = module.embed(x, slice(0, T - 1))
+            self._vehicles, self._t, self._embedded = vehicles, t, e
+            h = module.recur(e)
+            if det.config.propagation == "lstm":  # recurrent: propagates the whole sequence
+                mu, sigma = module.latents(h)
+                p_lv = module.lane_features(x, slice(0, T - 1))
+            else:  # one step, and the mean's step does not involve sigma
+                mu, sigma = module.f_mu(h[:, :, -1:]), None
+                p_lv = module.lane_features(x, slice(T - 2, T - 1))
+            mu_next, _ = module.propagate(mu, sigma, p_lv)
+            pred = module.f_dec(mu_next[:, :, -1]) * det.config.x_scale  # (1, N, 2) [m]
+            err = l2(pred, x.X[:, -1])[0].to("cpu", torch.float64).numpy()
+        return np.where(batch.vehicle_mask[0], err, np.nan)
 
 
 class SaberVAE(SaberDetector):

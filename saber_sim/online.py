@@ -1,0 +1,235 @@
+"""Online anomaly scores in ``info``: a gymnasium wrapper for saber-sim and highway-env envs.
+
+Each step, :class:`AnomalyScoreWrapper` records the live road with the dataset
+:class:`~saber_sim.data.recorder.Recorder` (the same rows, lane nodes and labels as a
+generated dataset), turns the step's rows into per-step features with
+:func:`saber_sim.features.frame_tensors`, keeps the last T' steps of each vehicle, and scores
+the newest step through :func:`saber_sim.features.gather` and the detector: the same feature
+code as offline, run on one step at a time.
+
+Causal score. The score of step t is the one-step prediction error of ``X_t`` from the
+window ending at t, the only window containing t that is complete at t. The paper's offline
+score (:meth:`~saber_sim.models.base.Detector.score_vehicles`) averages the error of step t
+over every window containing it, which needs up to T'-1 steps after t; the causal score
+uses no future, has no delay and always the longest context (T'-1 steps), but is not
+smoothed by that average, and a vehicle is first scored at the T'-th step of its track. It
+equals :meth:`~saber_sim.models.base.Detector.causal_vehicle_scores` on the same rollout
+recorded as a dataset (:func:`saber_sim.scoring.score_table` with ``causal=True``). A
+``threshold_`` set on offline scores is therefore not calibrated for it: for the online flag,
+prefer a quantile of causal frame scores of normal validation data.
+
+Vector envs. The wrapper's state lives in the wrapper, so one detector may serve several
+envs of a ``SyncVectorEnv``. For an ``AsyncVectorEnv`` each worker builds its env from the
+pickled env function: build the detector inside it (``lambda: AnomalyScoreWrapper(gym.make(ID),
+load_detector(path))``), pass ``detector`` a zero-argument factory, or capture a picklable
+detector.
+"""
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any, SupportsFloat
+
+import gymnasium as gym
+import numpy as np
+import pandas as pd
+
+from envs.road import RoadGeometry
+from saber_sim.data.recorder import Recorder, StableIds
+from saber_sim.features import FrameTensors, WindowBatch, frame_tensors, gather
+from saber_sim.lanes import BLOCK
+from saber_sim.models.base import Detector
+
+#: ``scorer(batch, vehicle_ids, t)``: errors ``(N,)`` of the last step of one window ending at step t
+StepScorer = Callable[[WindowBatch, np.ndarray, int], np.ndarray]
+
+INFO_KEYS = (
+    "anomaly_score",  # AS_t, max over scored vehicles; 0.0 during warm-up
+    "anomaly_warmup",  # no vehicle has T' steps yet
+    "vehicle_scores",  # {vehicle_id: score} of the vehicles with T' steps
+    "anomaly_flag",  # AS_t > threshold
+    "anomaly_label",  # ground truth: MAAD frame label, max over vehicles (0, 1, 2 = ignore)
+    "anomaly_acting_vehicle",  # id of the vehicle giving that label, None if normal
+    "anomaly_class",  # "normal" or the acting vehicle's behaviour name
+)
+_TRACKED = ("X", "C", "L", "L_mask", "label")  # per-step FrameTensors fields kept per vehicle
+
+
+class Track:
+    """The last T steps of one vehicle's per-step features (oldest first) and its step count."""
+
+    def __init__(self, frame: FrameTensors, T: int) -> None:
+        self.arrays = {f: np.zeros((T, *getattr(frame, f).shape[2:]), getattr(frame, f).dtype) for f in _TRACKED}
+        self.steps = 0
+
+    def push(self, frame: FrameTensors, slot: int) -> None:
+        """Append slot ``slot`` of a one-step ``frame``, dropping the oldest step."""
+        for f, a in self.arrays.items():
+            a[:-1] = a[1:]
+            a[-1] = getattr(frame, f)[0, slot]
+        self.steps += 1
+
+
+def window_scorer(detector: Detector) -> StepScorer:
+    """The detector's own incremental scorer (``detector.step_scorer()``) or, without one, its window errors."""
+    make = getattr(detector, "step_scorer", None)
+    if make is not None:
+        return make()
+    return lambda batch, vehicle_ids, t: detector.window_errors(batch)[0, -1]
+
+
+class AnomalyScoreWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
+    """Adds the detector's causal anomaly score and the step's ground truth to ``info``.
+
+    Modelled on :class:`gymnasium.wrappers.RecordEpisodeStatistics`: spaces, observations and
+    rewards pass through unchanged; the keys of :data:`INFO_KEYS`, each prefixed by
+    ``prefix``, are added at every ``reset`` and ``step``. A key that ``info`` already holds is
+    never overwritten: that raises a ``KeyError`` (choose another ``prefix``).
+
+    Args:
+        env: a saber-sim env, or any highway-env env whose ``unwrapped.road`` it can read.
+        detector: a fitted :class:`~saber_sim.models.base.Detector`, or a zero-argument
+            factory of one (called here, e.g. in an ``AsyncVectorEnv`` worker).
+        threshold: flag threshold on AS_t [m]; None takes ``detector.threshold_``.
+        prefix: prepended to every info key.
+        sensor_range: [m] score only vehicles within this distance of the ego's centre
+            (``env.unwrapped.vehicle``); None scores every vehicle on the road.
+        block: [m] lane-node block length; the one of the detector's training data.
+
+    Vehicles are every vehicle of ``road.vehicles`` (the agent ego included), on a saber-sim
+    road only those within ``[0, length]``; ids are :class:`~saber_sim.data.recorder.StableIds`
+    (a saber-sim driver's ``vid``, otherwise order of first appearance). A vehicle that leaves
+    (the road, or the sensor range) loses its buffer and starts a new track if it comes back.
+    Ground truth comes from the drivers' anomaly behaviours (always normal without them).
+    """
+
+    def __init__(
+        self,
+        env: gym.Env,
+        detector: Detector | Callable[[], Detector],
+        threshold: float | None = None,
+        prefix: str = "",
+        sensor_range: float | None = None,
+        block: float = BLOCK,
+    ) -> None:
+        gym.utils.RecordConstructorArgs.__init__(
+            self, detector=detector, threshold=threshold, prefix=prefix, sensor_range=sensor_range, block=block
+        )
+        gym.Wrapper.__init__(self, env)
+        self.detector = detector if isinstance(detector, Detector) else detector()
+        if not isinstance(self.detector, Detector):
+            raise TypeError(f"detector must be a Detector or a factory of one, got {type(self.detector).__name__}")
+        self.threshold = self.detector.threshold_ if threshold is None else float(threshold)
+        if self.threshold is None:
+            raise ValueError(f"{self.detector.name} has no threshold_: pass threshold= or fit the detector first")
+        if sensor_range is not None and not sensor_range > 0:
+            raise ValueError(f"sensor_range must be > 0 [m] or None, got {sensor_range}")
+        self.sensor_range = sensor_range
+        self.block = block
+        self.keys = {k: prefix + k for k in INFO_KEYS}
+        self.dt: float | None = None  # [s] policy step, read from the env at each reset
+        self.tracks: dict[int, Track] = {}
+        self.recorder: Recorder | None = None  #: this episode's recorder, new at each reset
+        self.scorer: StepScorer | None = None  #: this episode's scorer, new at each reset
+        self._t = 0
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]:
+        """Resets the env and every buffer, then scores step 0 (always warm-up)."""
+        obs, info = super().reset(seed=seed, options=options)
+        env = self.env.unwrapped
+        geometry = getattr(env, "geometry", None)
+        self.dt = 1.0 / env.config["policy_frequency"]
+        self.recorder = Recorder(
+            env.road, geometry if isinstance(geometry, RoadGeometry) else None, self.dt, 0, self.block,
+            select=self._sensed, ids=StableIds(),
+        )
+        self.tracks = {}
+        self.scorer = window_scorer(self.detector)
+        self._t = 0
+        return obs, self._add(info)
+
+    def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
+        """Steps the env and scores the new step."""
+        if self.recorder is None:
+            raise gym.error.ResetNeeded("call reset() before step()")
+        obs, reward, terminated, truncated, info = super().step(action)
+        self._t += 1
+        return obs, reward, terminated, truncated, self._add(info)
+
+    def buffer_sizes(self) -> dict[str, int]:
+        """What the wrapper holds now, for memory monitoring: tracks, buffered steps, remembered vehicles."""
+        return {
+            "tracks": len(self.tracks),
+            "buffered_steps": sum(min(tr.steps, self.detector.window) for tr in self.tracks.values()),
+            "last_positions": len(self.recorder.last) if self.recorder is not None else 0,
+            "ids": len(self.recorder.ids) if self.recorder is not None else 0,
+        }
+
+    # -- internals ----------------------------------------------------------------------
+    def _sensed(self, vehicles: list) -> list:
+        if self.sensor_range is None or not vehicles:
+            return list(vehicles)
+        ego = self.env.unwrapped.vehicle.position
+        pos = np.array([v.position for v in vehicles], dtype=float)
+        near = ((pos - ego) ** 2).sum(axis=1) <= self.sensor_range**2
+        return [v for v, ok in zip(vehicles, near) if ok]
+
+    def _add(self, info: dict[str, Any]) -> dict[str, Any]:
+        clash = [k for k in self.keys.values() if k in info]
+        if clash:
+            raise KeyError(f"info already has {clash}; AnomalyScoreWrapper never overwrites keys: "
+                           "give it another prefix")
+        info.update({self.keys[k]: v for k, v in self._observe().items()})
+        return info
+
+    def _observe(self) -> dict[str, Any]:
+        """Record step ``self._t``, update the tracks and score the vehicles that have T' steps."""
+        cols = self.recorder.rows(self._t)
+        if cols is None:
+            self.tracks = {}
+            return self._info({}, 0, None, "normal")
+        frame = frame_tensors(pd.DataFrame(cols), self.dt)
+        T = self.detector.window
+        tracks = {}
+        for slot, vid in enumerate(frame.vehicle_id[0].tolist()):
+            track = self.tracks.get(vid)
+            if track is None:
+                track = Track(frame, T)
+            track.push(frame, slot)
+            tracks[vid] = track
+        self.tracks = tracks  # departed vehicles dropped
+        scores = {}
+        full = [vid for vid, track in tracks.items() if track.steps >= T]
+        if full:
+            ids = np.asarray(full, np.int64)
+            batch = gather(self._window(ids), np.zeros(1, np.int64), T, self.detector.radius)
+            errors = self.scorer(batch, ids, self._t)
+            scores = {vid: float(e) for vid, e in zip(full, errors)}
+        labels = cols["label"]
+        k = int(np.argmax(labels))
+        if labels[k] == 0:
+            return self._info(scores, 0, None, "normal")
+        return self._info(scores, int(labels[k]), int(cols["vehicle_id"][k]), str(cols["behavior"][k]))
+
+    def _window(self, ids: np.ndarray) -> FrameTensors:
+        """The window of T' steps ending now over the vehicles ``ids``, as FrameTensors."""
+        T, tracks = self.detector.window, [self.tracks[v] for v in ids.tolist()]
+        stacked = {f: np.stack([tr.arrays[f] for tr in tracks], axis=1) for f in _TRACKED}
+        return FrameTensors(
+            **stacked,
+            present=np.ones((T, len(ids)), bool),
+            episode_id=np.zeros(T, np.int64),
+            t=np.arange(self._t - T + 1, self._t + 1, dtype=np.int64),
+            vehicle_id=np.broadcast_to(ids, (T, len(ids))),
+        )
+
+    def _info(self, scores: dict[int, float], label: int, acting: int | None, behaviour: str) -> dict[str, Any]:
+        score = max(scores.values()) if scores else 0.0
+        return {
+            "anomaly_score": score,
+            "anomaly_warmup": not scores,
+            "vehicle_scores": scores,
+            "anomaly_flag": bool(scores) and score > self.threshold,
+            "anomaly_label": label,
+            "anomaly_acting_vehicle": acting,
+            "anomaly_class": behaviour,
+        }
