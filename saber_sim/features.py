@@ -14,6 +14,7 @@ its rolling buffer, a small table of the same schema, through the same two funct
 """
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
@@ -61,19 +62,29 @@ class WindowBatch:
     vehicle_mask: np.ndarray  # (B, N) bool: vehicle present in all T steps of the window
 
 
-def frame_tensors(df: pd.DataFrame, dt: float, n_slots: int | None = None) -> FrameTensors:
+FEATURE_COLUMNS = (
+    "episode_id", "t", "vehicle_id", "x", "y", "vx", "vy", "label",
+    "front_x", "front_y", "front_ok", "left_x", "left_y", "left_ok", "right_x", "right_y", "right_ok",
+)
+
+
+def frame_tensors(table: pd.DataFrame | Mapping[str, np.ndarray], dt: float, n_slots: int | None = None) -> FrameTensors:
     """Dense per-frame tensors of a table, episodes in ascending ``episode_id``, steps in order.
 
+    ``table`` is a DataFrame in the dataset schema, or a mapping of its columns to arrays
+    (the online wrapper's rows of one step, without the cost of building a DataFrame).
     ``dt`` [s] is the recording step; ``X = (vx, vy) * dt`` since the table's velocity is the
     position difference over ``dt`` (on a track's first row, the simulator's velocity).
     ``n_slots`` pads the vehicle axis (defaults to the most vehicles of any episode).
     """
     if dt <= 0:
         raise ValueError(f"dt must be positive, got {dt}")
-    df = df.sort_values(["episode_id", "t", "vehicle_id"], kind="stable")
-    episodes = df["episode_id"].to_numpy()
-    steps = df["t"].to_numpy()
-    vids = df["vehicle_id"].to_numpy()
+    cols = {c: np.asarray(table[c]) for c in FEATURE_COLUMNS}
+    order = np.lexsort((cols["vehicle_id"], cols["t"], cols["episode_id"]))
+    cols = {c: v[order] for c, v in cols.items()}
+    episodes = cols["episode_id"]
+    steps = cols["t"]
+    vids = cols["vehicle_id"]
 
     # Frame index of each row: one frame per (episode, t) between each episode's first and last t.
     ep_keys, ep_inverse = np.unique(episodes, return_inverse=True)
@@ -106,16 +117,18 @@ def frame_tensors(df: pd.DataFrame, dt: float, n_slots: int | None = None) -> Fr
     label = np.full((n_frames, n), -1, np.int8)
     vehicle_id = np.full((n_frames, n), -1, np.int64)
 
-    pos = df[["x", "y"]].to_numpy(np.float64)
-    X[frame, slot] = df[["vx", "vy"]].to_numpy(np.float64) * dt
+    def xy(a: str, b: str) -> np.ndarray:
+        return np.column_stack([cols[a], cols[b]]).astype(np.float64)
+
+    pos = xy("x", "y")
+    X[frame, slot] = xy("vx", "vy") * dt
     C[frame, slot] = pos
     for k, side in enumerate(("front", "left", "right")):
-        ok = df[f"{side}_ok"].to_numpy(bool)
-        node = df[[f"{side}_x", f"{side}_y"]].to_numpy(np.float64) - pos
-        L[frame, slot, k] = np.where(ok[:, None], node, 0.0)
+        ok = cols[f"{side}_ok"].astype(bool)
+        L[frame, slot, k] = np.where(ok[:, None], xy(f"{side}_x", f"{side}_y") - pos, 0.0)
         L_mask[frame, slot, k] = ok
     present[frame, slot] = True
-    label[frame, slot] = df["label"].to_numpy(np.int8)
+    label[frame, slot] = cols["label"].astype(np.int8)
     vehicle_id[frame, slot] = vids
 
     frame_episode = np.repeat(ep_keys, ep_len)

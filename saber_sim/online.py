@@ -31,7 +31,6 @@ from typing import Any, SupportsFloat
 
 import gymnasium as gym
 import numpy as np
-import pandas as pd
 
 from envs.road import RoadGeometry
 from saber_sim.data.recorder import Recorder, StableIds
@@ -187,7 +186,7 @@ class AnomalyScoreWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         if cols is None:
             self.tracks = {}
             return self._info({}, 0, None, "normal")
-        frame = frame_tensors(pd.DataFrame(cols), self.dt)
+        frame = frame_tensors(cols, self.dt)
         T = self.detector.window
         tracks = {}
         for slot, vid in enumerate(frame.vehicle_id[0].tolist()):
