@@ -1,4 +1,4 @@
-"""STGAE / STGAE-KDE: adjacency, loss, shapes, a training step, KDE scoring, persistence."""
+"""STGAE / STGAE-KDE: adjacency, loss, shapes, a training step, optimiser and schedule, KDE scoring, persistence."""
 from __future__ import annotations
 
 import numpy as np
@@ -9,7 +9,9 @@ import torch
 from saber_sim.data.schema import COLUMNS, conform
 from saber_sim.features import WINDOW, frame_tensors, gather, window_starts
 from saber_sim.models import load_detector
+from saber_sim.models.base import load_checkpoint
 from saber_sim.models.stgae import (
+    MAX_NLL,
     STGAE,
     STGAEKDE,
     STGAENet,
@@ -18,7 +20,7 @@ from saber_sim.models.stgae import (
     relative_adjacency,
     sample_bivariate,
 )
-from saber_sim.models.torch_base import to_tensors
+from saber_sim.models.torch_base import TrainConfig, to_tensors
 
 DT = 0.2  # [s]
 SPEED = 25.0  # [m/s]
@@ -61,6 +63,15 @@ def _frames(**kw):
 
 
 TINY = {"epochs": 3, "batch_size": 16, "progress": False}
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    """One torch thread: the test machines' two cores are shared."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
 
 
 @pytest.fixture(scope="module")
@@ -176,6 +187,88 @@ def test_loss_ignores_absent_agents(train_frames):
         x.X[:, :, 1] = 1e3  # garbage in an absent slot must not matter
         assert det.loss(det.module, x).item() == pytest.approx(lone.item(), rel=1e-6)
     assert lone.item() != pytest.approx(base.item())
+
+
+# -- optimiser, schedule, validation ---------------------------------------------------------
+def test_stgae_trains_with_maads_sgd_and_steplr_others_keep_adam():
+    cfg = STGAE.default_train_config()
+    assert (cfg.optimizer, cfg.momentum, cfg.lr, cfg.lr_step, cfg.lr_gamma) == ("sgd", 0.0, 0.01, 150, 0.2)
+    assert (cfg.epochs, cfg.batch_size, cfg.weight_decay, cfg.patience) == (250, 128, 0.0, None)
+    params = list(STGAENet(WINDOW).parameters())
+    assert type(cfg.make_optimizer(params)) is torch.optim.SGD
+    assert TrainConfig(optimizer="sgd", momentum=0.9).make_optimizer(params).defaults["momentum"] == 0.9
+    base = TrainConfig()
+    assert type(base.make_optimizer(params)) is torch.optim.Adam and base.make_scheduler(base.make_optimizer(params)) is None
+
+
+@pytest.mark.parametrize("bad", [{"optimizer": "rmsprop"}, {"momentum": 0.9}, {"optimizer": "sgd", "momentum": -0.1},
+                                 {"lr_step": 0}, {"lr_gamma": 0.0}])
+def test_invalid_optimiser_settings_rejected(bad):
+    with pytest.raises(ValueError):
+        TrainConfig(**bad)
+
+
+def _next_lrs(det, frames, **fit) -> list[float]:
+    """Fit, recording after every epoch the learning rate the next epoch will use."""
+    lrs = []
+    det.fit(frames, on_epoch_end=lambda *_: lrs.append(det.training_state()["optimizer"]["param_groups"][0]["lr"]), **fit)
+    return lrs
+
+
+def test_lr_decays_by_gamma_every_lr_step_epochs(train_frames):
+    det = STGAE(train={**TINY, "epochs": 5, "lr_step": 2, "lr_gamma": 0.2})
+    lr = det.train_config.lr
+    # stepped per epoch (3 optimiser steps each here), not per batch
+    np.testing.assert_allclose(_next_lrs(det, train_frames), [lr, lr * 0.2, lr * 0.2, lr * 0.04, lr * 0.04], rtol=1e-12)
+
+
+def test_resume_restores_the_schedule_and_matches_uninterrupted_training(train_frames, tmp_path):
+    # lr_step 2, crash after epoch 0: a fresh scheduler would decay one epoch late
+    train = {**TINY, "lr_step": 2, "lr_gamma": 0.2}
+    val = _frames(n_episodes=2, seed=1)
+    whole = STGAE(train=train)
+    whole_lrs = _next_lrs(whole, train_frames, val=val)
+
+    path = tmp_path / "run.pt"
+    first = STGAE(train=train)
+
+    def save_then_crash(epoch, train_loss, val_loss):
+        first.save(path, training=first.training_state())
+        if epoch == 0:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        first.fit(train_frames, val, on_epoch_end=save_then_crash)
+    resumed = load_detector(path)
+    lrs = _next_lrs(resumed, train_frames, val=val, resume=load_checkpoint(path)["training"])
+    assert lrs == whole_lrs[1:] and resumed.history == whole.history
+    for k, v in whole.module.state_dict().items():
+        torch.testing.assert_close(resumed.module.state_dict()[k], v, rtol=0, atol=0)
+
+
+def test_validation_loss_of_the_kept_weights_is_the_best_recorded(train_frames):
+    """BatchNorm statistics are recalibrated every epoch, so the kept network is the one validated."""
+    val = _frames(n_episodes=2, seed=1)
+    det = STGAE(train={**TINY, "epochs": 4}).fit(train_frames, val)
+    best = min(v for _, v in det.history)
+    assert det.validation_loss(val) == pytest.approx(best, rel=1e-6, abs=1e-6)
+
+
+def test_loss_caps_each_entry_like_maads_density_clamp(train_frames):
+    """An entry beyond MAAD's 1e-20 density floor adds MAX_NLL and no gradient (SGD stays finite)."""
+    det = STGAE(train={"progress": False})
+    x = to_tensors(gather(train_frames, window_starts(train_frames)[:8]))
+    det.module.train()
+    x.X[:, 5:] += 100.0  # displacements far outside any predicted Gaussian from step 5 on
+    loss = det.loss(det.module, x)
+    loss.backward()
+    assert loss.item() <= MAX_NLL and all(torch.isfinite(p.grad).all() for p in det.module.parameters())
+    det.module.zero_grad()
+    x.X[:] += 100.0
+    loss = det.loss(det.module, x)
+    loss.backward()
+    assert loss.item() == pytest.approx(MAX_NLL)
+    assert all(not p.grad.any() for p in det.module.parameters() if p.grad is not None)
 
 
 # -- detectors ------------------------------------------------------------------------------

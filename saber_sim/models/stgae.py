@@ -6,7 +6,8 @@ form a graph with edge weights ``1 / ||dp_h - dp_k||`` [1/m], self-loops, normal
 then 5 Conv2d 3x3 layers with the T steps as channels over a (5 features x N agents) image;
 its output per (step, agent) parameterises a bivariate Gaussian over the displacement
 (mu_x, mu_y, log sigma_x, log sigma_y, atanh rho). Training minimises the Gaussian NLL of the
-observed displacement, averaged over present (step, agent) entries per window, then over windows.
+observed displacement (capped at ``MAX_NLL`` per entry, as MAAD's loss), averaged over present
+(step, agent) entries per window, then over windows.
 
 - :class:`STGAE` (reconstruction): 20 displacement sequences are sampled from the predicted
   Gaussians; each is integrated from the window's start position and scored by its position
@@ -24,7 +25,10 @@ Where the code departs from MAAD's: the time-as-channels reshape is a ``permute`
 losses); agent slots are padded, so absent agents are zeroed after the ST-GCN layer (the
 decoder's 3x3 convs mix neighbouring agent slots) and masked out of the loss and the codes;
 a window's first displacement is the observed one (MAAD sets it to zero); BatchNorm running
-statistics are recomputed after training (:meth:`STGAE.recalibrate_batchnorm`). MAAD's code
+statistics are recomputed on the train windows after every epoch
+(:meth:`STGAE.recalibrate_batchnorm`), so the validation loss, the kept best weights and the
+final model are the same eval-mode network; the weights of the lowest validation loss are kept
+(MAAD keeps the last epoch's). MAAD's code
 normalises the adjacency with networkx's ``normalized_laplacian_matrix``, i.e.
 ``I - D^-1/2 A D^-1/2``; the default here is ``D^-1/2 A D^-1/2`` as specified for this
 project (``STGAENetConfig.laplacian`` switches to MAAD's operator).
@@ -50,6 +54,9 @@ MIN_EDGE_DISTANCE = 1e-6
 GAUSSIAN_PARAMS = 5
 #: largest |rho| of the bivariate Gaussian, keeps 1 - rho^2 away from zero
 MAX_CORRELATION = 1.0 - 1e-6
+#: cap of the training NLL per (step, agent) [nats]: MAAD's loss clamps the density at 1e-20, so an
+#: entry beyond it adds a constant and no gradient (without it, SGD at lr 0.01 diverges on outliers)
+MAX_NLL = -math.log(1e-20)
 
 
 def relative_adjacency(X: Tensor, present: Tensor, laplacian: bool = False) -> Tensor:
@@ -195,26 +202,32 @@ class STGAEKDEConfig(STGAENetConfig):
 class _STGAEBase(TorchDetector):
     """Shared network and NLL training; subclasses define the score."""
 
-    #: MAAD's epochs, lr and windows per step, no early stopping or weight decay. MAAD's optimiser
-    #: is SGD with StepLR(150, gamma 0.2); TorchDetector's loop is Adam without a scheduler.
-    train_defaults = {"epochs": 250, "lr": 0.01, "batch_size": 128, "weight_decay": 0.0, "patience": None}
+    #: MAAD's ``config_stgae_train.yaml``: plain SGD (no momentum, no weight decay), lr 0.01 decayed
+    #: by StepLR(150 epochs, gamma 0.2), 250 epochs, 128 windows per step, no early stopping
+    train_defaults = {"epochs": 250, "lr": 0.01, "batch_size": 128, "weight_decay": 0.0, "patience": None,
+                      "optimizer": "sgd", "momentum": 0.0, "lr_step": 150, "lr_gamma": 0.2}
 
     def build(self) -> nn.Module:
         return STGAENet(self.config.window, self.config.temporal_kernel, self.config.n_cnn, self.config.laplacian)
 
-    def _fit(self, train: FrameTensors, val: FrameTensors | None, **loop: Any) -> None:
-        """Train (``loop``: TorchDetector's callback/resume), then :meth:`recalibrate_batchnorm`."""
-        super()._fit(train, val, **loop)
-        self.recalibrate_batchnorm(train)
+    def _train_epoch(self, frames: FrameTensors, starts: np.ndarray, opt: torch.optim.Optimizer, shuffle: torch.Generator) -> float:
+        """One epoch of TorchDetector's loop, then :meth:`recalibrate_batchnorm` on the train windows."""
+        loss = super()._train_epoch(frames, starts, opt, shuffle)
+        self.recalibrate_batchnorm(frames)
+        return loss
 
     def recalibrate_batchnorm(self, frames: FrameTensors) -> None:
-        """Recompute every BatchNorm's running statistics with the final weights over all windows
-        of ``frames`` (an equal-weight average of batch statistics).
+        """Recompute every BatchNorm's running statistics with the current weights over all windows
+        of ``frames`` (an equal-weight average of batch statistics); training outputs are unchanged.
 
         The displacement channels have a large mean next to a tiny spread (~5 m vs ~0.05 m a
         step), so running averages that lag the last optimiser steps by a fraction of that
-        spread put eval-mode outputs many sigmas off (a decaying lr, MAAD's StepLR, shrinks the
-        lag; TorchDetector's eval-mode validation loss during training still sees it).
+        spread put eval-mode outputs many sigmas off, and an eval-mode validation loss with
+        them would rank epochs by that lag. Recalibrating after each epoch (one forward pass
+        over the train windows, no gradients) gives the eval-mode network that would be
+        deployed at that epoch; the alternative, a train-mode (batch statistics) validation
+        loss, would score a network that is never deployed and hide shifts of a validation
+        batch's own statistics.
         """
         norms = [m for m in self.module.modules() if isinstance(m, nn.BatchNorm2d)]
         momenta = [m.momentum for m in norms]
@@ -231,9 +244,9 @@ class _STGAEBase(TorchDetector):
         self.module.eval()
 
     def loss(self, module: nn.Module, x: WindowTensors) -> Tensor:
-        """Bivariate NLL [nats]: mean over present (step, agent) per window, then over windows."""
+        """Bivariate NLL [nats], capped at ``MAX_NLL``: mean over present (step, agent) per window, then over windows."""
         params, _ = module(x.X, x.vehicle_mask)
-        nll = bivariate_nll(params, x.X)
+        nll = bivariate_nll(params, x.X).clamp(max=MAX_NLL)
         m = x.vehicle_mask[:, None, :].expand_as(nll).to(nll.dtype)
         return ((nll * m).sum((1, 2)) / m.sum((1, 2)).clamp_min(1.0)).mean()
 

@@ -27,7 +27,10 @@ plain dicts) and ``state()`` (the module's weights on CPU); both load with
 ``torch.load(weights_only=True)``. For resumable training, pass ``on_epoch_end`` to
 :meth:`TorchDetector.fit` and save :meth:`TorchDetector.training_state` from it (for instance
 ``det.save(path, training=det.training_state())``); ``fit(..., resume=that_dict)`` continues
-from the next epoch with the same optimiser, RNG and early-stopping state.
+from the next epoch with the same optimiser, learning-rate schedule, RNG and early-stopping state.
+
+The optimiser is Adam by default (the paper's Appendix A) or SGD (``TrainConfig.optimizer``), with
+an optional StepLR schedule (``lr_step``, ``lr_gamma``) stepped once per epoch.
 """
 from __future__ import annotations
 
@@ -35,7 +38,7 @@ import copy
 import math
 import warnings
 from dataclasses import asdict, dataclass, fields
-from typing import Any, Callable, ClassVar
+from typing import Any, Callable, ClassVar, Iterable
 
 import numpy as np
 import torch
@@ -47,6 +50,7 @@ from saber_sim.models.base import Detector
 
 #: ``on_epoch_end(epoch, train_loss, val_loss)``; epoch counts from 0, val_loss is None without val
 EpochCallback = Callable[[int, float, float | None], None]
+OPTIMIZERS = ("adam", "sgd")
 
 
 @dataclass
@@ -59,12 +63,18 @@ class ModelConfig:
 
 @dataclass
 class TrainConfig:
-    """Optimisation settings (Adam with L2 weight decay, as the paper's Appendix A)."""
+    """Optimisation settings; defaults are Adam with L2 weight decay and a constant lr (Appendix A)."""
 
     epochs: int = 500
-    lr: float = 1e-3
+    lr: float = 1e-3  #: initial learning rate
     batch_size: int = 64  #: training windows per step
-    weight_decay: float = 1e-6
+    weight_decay: float = 1e-6  #: L2 penalty added to the gradient (Adam and SGD alike)
+    optimizer: str = "adam"  #: "adam" or "sgd"
+    #: SGD momentum; 0 is plain SGD, as MAAD's ``torch.optim.SGD(params, lr)``; must be 0 for Adam
+    momentum: float = 0.0
+    #: StepLR: lr times ``lr_gamma`` every ``lr_step`` epochs (None: constant lr)
+    lr_step: int | None = None
+    lr_gamma: float = 0.1  #: StepLR decay factor (torch's default)
     #: stop after this many epochs without a better validation loss (None: run all epochs)
     patience: int | None = 50
     seed: int = 0
@@ -72,6 +82,28 @@ class TrainConfig:
     num_threads: int | None = None  #: torch CPU threads, process-wide, set on construction (None: keep)
     eval_batch_size: int = 256  #: windows per scoring / validation batch
     progress: bool = True  #: tqdm bar over epochs
+
+    def __post_init__(self) -> None:
+        if self.optimizer not in OPTIMIZERS:
+            raise ValueError(f"optimizer must be one of {OPTIMIZERS}, got {self.optimizer!r}")
+        if self.momentum < 0 or (self.momentum and self.optimizer != "sgd"):
+            raise ValueError(f"momentum must be >= 0 and is for optimizer='sgd' only, got {self.momentum} with {self.optimizer!r}")
+        if self.lr_step is not None and self.lr_step < 1:
+            raise ValueError(f"lr_step must be >= 1 epoch or None, got {self.lr_step}")
+        if not 0.0 < self.lr_gamma <= 1.0:
+            raise ValueError(f"lr_gamma must be in (0, 1], got {self.lr_gamma}")
+
+    def make_optimizer(self, params: Iterable[nn.Parameter]) -> torch.optim.Optimizer:
+        """The configured optimiser over ``params``."""
+        if self.optimizer == "sgd":
+            return torch.optim.SGD(params, lr=self.lr, momentum=self.momentum, weight_decay=self.weight_decay)
+        return torch.optim.Adam(params, lr=self.lr, weight_decay=self.weight_decay)
+
+    def make_scheduler(self, optimizer: torch.optim.Optimizer) -> torch.optim.lr_scheduler.StepLR | None:
+        """The per-epoch StepLR schedule of ``optimizer``, or None for a constant lr."""
+        if self.lr_step is None:
+            return None
+        return torch.optim.lr_scheduler.StepLR(optimizer, step_size=self.lr_step, gamma=self.lr_gamma)
 
 
 @dataclass
@@ -161,10 +193,10 @@ class TorchDetector(Detector):
         starts = window_starts(train, self.window)
         if len(starts) == 0:
             raise ValueError(f"{self.name}: no training windows of {self.window} steps")
-        opt = torch.optim.Adam(self.module.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+        opt = cfg.make_optimizer(self.module.parameters())
         shuffle = torch.Generator().manual_seed(cfg.seed)
         torch.manual_seed(cfg.seed)  # sampling noise in the loss (reparameterisation, dropout)
-        prog = _Progress(opt, shuffle, best_state=self._weights())
+        prog = _Progress(opt, cfg.make_scheduler(opt), shuffle, best_state=self._weights())
         self.history = []
         if resume is not None:
             self._resume(prog, resume)
@@ -174,6 +206,8 @@ class TorchDetector(Detector):
         bar = tqdm(range(prog.epoch, last), initial=prog.epoch, total=cfg.epochs, desc=self.name, disable=not cfg.progress)
         for epoch in bar:
             train_loss = self._train_epoch(train, starts, opt, shuffle)
+            if prog.scheduler is not None:
+                prog.scheduler.step()
             val_loss = self.validation_loss(val) if val is not None else None
             monitored = train_loss if val_loss is None else val_loss
             if monitored < prog.best_loss:
@@ -196,6 +230,8 @@ class TorchDetector(Detector):
     def _resume(self, prog: _Progress, resume: dict[str, Any]) -> None:
         self.module.load_state_dict(resume["state_dict"])
         prog.optimizer.load_state_dict(resume["optimizer"])
+        if prog.scheduler is not None:
+            prog.scheduler.load_state_dict(resume["scheduler"])
         prog.shuffle.set_state(resume["shuffle_rng"])
         torch.set_rng_state(resume["torch_rng"])
         if self.device.type == "cuda" and resume["cuda_rng"] is not None:
@@ -245,6 +281,7 @@ class TorchDetector(Detector):
             "bad_epochs": p.bad_epochs,
             "history": [list(h) for h in self.history],
             "optimizer": _cpu(p.optimizer.state_dict()),
+            "scheduler": None if p.scheduler is None else _cpu(p.scheduler.state_dict()),
             "shuffle_rng": p.shuffle.get_state(),
             "torch_rng": torch.get_rng_state(),
             "cuda_rng": torch.cuda.get_rng_state(self.device) if self.device.type == "cuda" else None,
@@ -288,6 +325,7 @@ class _Progress:
     """Training state carried across epochs (and across a resume)."""
 
     optimizer: torch.optim.Optimizer
+    scheduler: torch.optim.lr_scheduler.StepLR | None  #: stepped after every epoch
     shuffle: torch.Generator
     best_state: dict[str, Tensor]
     epoch: int = 0  #: finished epochs
