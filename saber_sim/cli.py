@@ -166,6 +166,8 @@ def _add_stress(sub) -> None:
     p.add_argument("--intensity", type=float, nargs=2, metavar=("LOW", "HIGH"),
                    help="intensity range in [0, 1] (default: the training preset's)")
     p.add_argument("--out", help="folder for metrics.json, metrics.md and scores.parquet")
+    p.add_argument("--closed-loop", action="store_true",
+                   help="also run every stress episode closed loop (reactive vs passive ego) and report it")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_stress)
 
@@ -175,10 +177,77 @@ def cmd_stress(args) -> int:
 
     if str(Path.cwd()) not in sys.path:  # plug-in modules in the current folder, as with `python -m`
         sys.path.insert(0, str(Path.cwd()))
+    if args.closed_loop:
+        from saber_sim.closed_loop import register_stress_section
+
+        register_stress_section()
     report = stress_test(args.checkpoint, args.anomaly, episodes=args.episodes, normal_episodes=args.normal_episodes,
                          seed=args.seed, out=args.out, intensity=args.intensity, progress=not args.no_progress)
     print(stress_markdown(report))
+    if "closed_loop" in report:
+        from saber_sim.atomic import write_text
+        from saber_sim.closed_loop import closed_loop_markdown
+
+        table = closed_loop_markdown(report["closed_loop"])
+        print(table)
+        if args.out:
+            write_text(Path(args.out) / "closed_loop.md", table)
     if args.out:
+        print(f"outputs in {args.out}")
+    return 0
+
+
+def _add_closed_loop(sub) -> None:
+    p = sub.add_parser("closed-loop", help="reactive vs passive ego on seeded episodes, with the online anomaly flag")
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--checkpoint", help="run folder or checkpoint.pt (its stored dataset config sets the scenes)")
+    src.add_argument("--model", choices=("cvm",),
+                     help="untrained baseline; its threshold is set on the preset's normal validation episodes")
+    p.add_argument("--preset", help="with --model: preset id or name (default: maad); a checkpoint brings its own")
+    p.add_argument("--episodes", type=int, default=5, help="episodes per anomaly class (default: 5)")
+    p.add_argument("--normal-episodes", type=int, default=5, help="normal episodes (default: 5)")
+    p.add_argument("--behaviours", help="comma-separated anomaly classes (default: the preset's)")
+    p.add_argument("--background-vehicles", type=int, default=4, help="normal drivers besides the scene's (default: 4)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", help="folder for closed_loop.json and closed_loop.md")
+    p.set_defaults(func=cmd_closed_loop)
+
+
+def cmd_closed_loop(args) -> int:
+    from policies.behaviour import get_behaviour
+    from saber_sim.atomic import write_text
+    from saber_sim.closed_loop import causal_threshold, closed_loop_eval, closed_loop_markdown
+
+    if args.checkpoint is not None:
+        if args.preset is not None:
+            raise ValueError("--preset goes with --model; a checkpoint's scenes follow its stored dataset config")
+        from saber_sim.models import load_checkpoint, load_detector
+        from saber_sim.stress import preset_from_config
+        from saber_sim.training import CHECKPOINT
+
+        path = Path(args.checkpoint) / CHECKPOINT if Path(args.checkpoint).is_dir() else Path(args.checkpoint)
+        meta = load_checkpoint(path).get("dataset")
+        if not meta or "config" not in meta:
+            raise ValueError(f"{path} stores no dataset generation config; train it on a generated dataset")
+        preset, detector = preset_from_config(meta["config"]), load_detector(path)
+    else:
+        from saber_sim.data.presets import get_preset
+        from saber_sim.models import detector_class
+
+        preset, detector = get_preset(args.preset or "maad"), detector_class(args.model)()
+    behaviours = [b.strip() for b in args.behaviours.split(",") if b.strip()] if args.behaviours else preset.behaviours
+    for b in behaviours:
+        get_behaviour(b)  # unknown names fail before any episode runs
+    causal_threshold(detector, preset, args.seed)  # the online score needs its own threshold
+    report = closed_loop_eval(detector, preset, behaviours, args.episodes, args.normal_episodes, seed=args.seed,
+                              background_vehicles=args.background_vehicles)
+    table = closed_loop_markdown(report)
+    print(table)
+    if args.out:
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        write_text(out / "closed_loop.json", json.dumps(report, indent=2, allow_nan=False) + "\n")
+        write_text(out / "closed_loop.md", table)
         print(f"outputs in {args.out}")
     return 0
 
@@ -191,6 +260,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_train(sub)
     _add_evaluate(sub)
     _add_stress(sub)
+    _add_closed_loop(sub)
     return parser
 
 

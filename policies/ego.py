@@ -1,0 +1,218 @@
+"""Ego policies for closed-loop runs: a reactive ego that uses per-vehicle anomaly scores, and a passive one.
+
+Both drive the agent-controlled ego of :class:`~envs.divided_highway.DividedHighwayEnv`
+(``"ego": "agent"``, an :class:`~highway_env.vehicle.controller.MDPVehicle`) through
+highway-env's ``DiscreteMetaAction`` (:data:`ACTIONS`). They read the road and the ego from
+the env and get the anomaly scores as an input, ``{vehicle_id: score}`` and a threshold
+(e.g. ``info["vehicle_scores"]`` of an anomaly-score wrapper): they never run a detector.
+A score's vehicle is the road vehicle whose ``vid`` equals its id (saber-sim drivers); the
+ego itself and vehicles without a ``vid`` are never reacted to.
+
+Geometry is measured in the frame of the ego's current lane: ``s`` along it, ``r`` across it
+[m]. A vehicle is *in a lane* when its centre lies within half a lane width of that lane's
+centre line, whatever its carriageway or heading (a wrong-way driver in the ego's lane counts).
+
+Normal driving (:class:`PassiveEgo`, and :class:`ReactiveEgo` while nothing is flagged), first
+rule that applies:
+
+1. too close: the leader's time headway ``gap / v_ego`` is below ``time_headway`` [s], or the
+   time-to-collision (:func:`ttc_ahead`) is below ``min_ttc`` [s]: SLOWER;
+2. keep right: if the lane to the right (higher lane id, same carriageway) is free
+   (:meth:`PassiveEgo.lane_free`) and no lane change is under way: LANE_RIGHT;
+3. speed: FASTER / SLOWER / IDLE moves the target speed toward ``cruise_speed`` [m/s].
+
+Reaction (:class:`ReactiveEgo`), while a vehicle is *flagged*: its score is above the
+threshold and it is within ``react_range`` [m] of the ego along the lane (ahead or behind),
+first rule that applies:
+
+1. move away: if a neighbour lane *of the ego's carriageway* (same road edge: never across
+   the divider) puts the ego at least ``LATERAL_MARGIN`` [m] further sideways from the nearest
+   flagged vehicle than the current lane, and is free, and no lane change is under way:
+   LANE_LEFT / LANE_RIGHT toward it;
+2. more headway: too close (as above) with ``react_headway`` [s] instead of ``time_headway``: SLOWER;
+3. slow down: FASTER / SLOWER / IDLE moves the target speed toward
+   ``min(cruise_speed, react_speed)`` [m/s].
+
+Keep-right is off while reacting (it would undo rule 1).
+"""
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+
+#: highway-env's DiscreteMetaAction indices (its default action set)
+ACTIONS = {"LANE_LEFT": 0, "IDLE": 1, "LANE_RIGHT": 2, "FASTER": 3, "SLOWER": 4}
+LATERAL_MARGIN = 1.0  # [m] a lane change away must gain at least this much lateral distance
+
+
+def in_lane(lane, position: np.ndarray) -> bool:
+    """Whether a centre ``position`` [m] lies within half a lane width of ``lane``'s centre line."""
+    s, r = lane.local_coordinates(position)
+    return abs(r) < lane.width_at(s) / 2
+
+
+def _along(lane, vehicle) -> tuple[float, float]:
+    """``(s, v_s)``: position along ``lane`` [m] and speed along its direction [m/s]."""
+    s, _ = lane.local_coordinates(vehicle.position)
+    heading = lane.heading_at(s)
+    return float(s), float(vehicle.velocity @ np.array([np.cos(heading), np.sin(heading)]))
+
+
+def leader(road, ego, lane=None) -> tuple[Any, float] | None:
+    """The nearest vehicle ahead of ``ego`` in ``lane`` (default: the ego's) and the bumper gap [m] to it."""
+    lane = ego.lane if lane is None else lane
+    s_ego, _ = _along(lane, ego)
+    best = None
+    for v in road.vehicles:
+        if v is ego or not in_lane(lane, v.position):
+            continue
+        s, _ = _along(lane, v)
+        if s > s_ego:
+            gap = s - s_ego - (ego.LENGTH + v.LENGTH) / 2
+            if best is None or gap < best[1]:
+                best = (v, gap)
+    return best
+
+
+def ttc_ahead(road, ego) -> float:
+    """Time-to-collision [s] with the vehicle ahead in the ego's lane: ``gap / closing speed``.
+
+    ``gap`` is the bumper-to-bumper distance along the lane [m] (0 once overlapping), the
+    closing speed the ego's speed along the lane minus the leader's [m/s] (a wrong-way leader
+    closes at the sum of both). ``inf`` with no leader or when not closing.
+    """
+    ahead = leader(road, ego)
+    if ahead is None:
+        return float("inf")
+    v, gap = ahead
+    closing = _along(ego.lane, ego)[1] - _along(ego.lane, v)[1]
+    return max(gap, 0.0) / closing if closing > 0 else float("inf")
+
+
+class PassiveEgo:
+    """Normal driving that ignores anomaly scores (the baseline); rules in the module docstring.
+
+    Args:
+        cruise_speed: [m/s] speed it holds in free flow (snapped to the ego's target speeds).
+        time_headway: [s] least gap / own speed to the leader before it slows.
+        min_ttc: [s] least time-to-collision with the leader before it slows.
+        lane_change_gap: [m] a lane is free when no vehicle in it is within this distance
+            along the road, ahead or behind, of the ego.
+    """
+
+    def __init__(self, cruise_speed: float = 25.0, time_headway: float = 1.5, min_ttc: float = 4.0,
+                 lane_change_gap: float = 20.0) -> None:
+        self.cruise_speed = cruise_speed
+        self.time_headway = time_headway
+        self.min_ttc = min_ttc
+        self.lane_change_gap = lane_change_gap
+
+    def act(self, env, vehicle_scores: Mapping[int, float], threshold: float) -> int:
+        """The DiscreteMetaAction for this step; scores [m] and ``threshold`` [m] are ignored."""
+        return self.cruise(env.unwrapped)
+
+    # -- shared rules -----------------------------------------------------------------------
+    def cruise(self, env, speed: float | None = None, headway: float | None = None, keep_right: bool = True) -> int:
+        """Normal rules 1-3 with an optional lower speed [m/s] and longer headway [s]."""
+        ego = env.vehicle
+        if self.too_close(env, self.time_headway if headway is None else headway):
+            return ACTIONS["SLOWER"]
+        if keep_right and not self.changing_lane(ego):
+            right = self.neighbour_lanes(env)[1]
+            if right is not None and self.lane_free(env, right):
+                return ACTIONS["LANE_RIGHT"]
+        return self.toward_speed(ego, self.cruise_speed if speed is None else min(speed, self.cruise_speed))
+
+    def too_close(self, env, headway: float) -> bool:
+        """Whether the leader is within ``headway`` [s] of the ego or the TTC is below ``min_ttc`` [s]."""
+        ego = env.vehicle
+        ahead = leader(env.road, ego)
+        if ahead is None:
+            return False
+        return ahead[1] < headway * max(ego.speed, 0.0) or ttc_ahead(env.road, ego) < self.min_ttc
+
+    @staticmethod
+    def toward_speed(ego, speed: float) -> int:
+        """FASTER, SLOWER or IDLE: moves the target speed to the highest target speed <= ``speed`` [m/s]."""
+        speeds = np.asarray(ego.target_speeds, float)
+        allowed = speeds[speeds <= speed + 1e-6]
+        goal = allowed.max() if len(allowed) else speeds.min()
+        if ego.target_speed > goal + 1e-6:
+            return ACTIONS["SLOWER"]
+        if ego.target_speed < goal - 1e-6:
+            return ACTIONS["FASTER"]
+        return ACTIONS["IDLE"]
+
+    @staticmethod
+    def changing_lane(ego) -> bool:
+        return ego.target_lane_index != ego.lane_index
+
+    @staticmethod
+    def neighbour_lanes(env) -> tuple[tuple | None, tuple | None]:
+        """Lane indices left (toward the divider) and right of the ego in its own carriageway, None at its edge."""
+        _from, _to, lane_id = env.vehicle.lane_index
+        n = len(env.road.network.graph[_from][_to])
+        return ((_from, _to, lane_id - 1) if lane_id > 0 else None,
+                (_from, _to, lane_id + 1) if lane_id < n - 1 else None)
+
+    def lane_free(self, env, lane_index: tuple) -> bool:
+        """Whether no other vehicle in that lane is within ``lane_change_gap`` [m] along it of the ego."""
+        lane = env.road.network.get_lane(lane_index)
+        s_ego, _ = _along(lane, env.vehicle)
+        return not any(v is not env.vehicle and in_lane(lane, v.position)
+                       and abs(_along(lane, v)[0] - s_ego) < self.lane_change_gap for v in env.road.vehicles)
+
+
+class ReactiveEgo(PassiveEgo):
+    """Normal driving that reacts to flagged vehicles; rules in the module docstring.
+
+    Args (besides :class:`PassiveEgo`'s):
+        react_speed: [m/s] speed cap while a vehicle is flagged.
+        react_headway: [s] time headway kept while a vehicle is flagged.
+        react_range: [m] a flagged vehicle further than this along the lane is ignored.
+    """
+
+    def __init__(self, cruise_speed: float = 25.0, time_headway: float = 1.5, min_ttc: float = 4.0,
+                 lane_change_gap: float = 20.0, react_speed: float = 15.0, react_headway: float = 3.0,
+                 react_range: float = 120.0) -> None:
+        super().__init__(cruise_speed, time_headway, min_ttc, lane_change_gap)
+        self.react_speed = react_speed
+        self.react_headway = react_headway
+        self.react_range = react_range
+
+    def act(self, env, vehicle_scores: Mapping[int, float], threshold: float) -> int:
+        """The DiscreteMetaAction for this step, given ``{vehicle_id: score}`` [m] and the flag ``threshold`` [m]."""
+        env = env.unwrapped
+        flagged = self.flagged(env, vehicle_scores, threshold)
+        if not flagged:
+            return self.cruise(env)
+        if not self.changing_lane(env.vehicle):
+            away = self.away_lane(env, flagged)
+            if away is not None:
+                return away
+        return self.cruise(env, speed=self.react_speed, headway=self.react_headway, keep_right=False)
+
+    def flagged(self, env, vehicle_scores: Mapping[int, float], threshold: float) -> list:
+        """Road vehicles (not the ego) scored above ``threshold`` and within ``react_range`` [m] along the lane."""
+        ego = env.vehicle
+        s_ego, _ = _along(ego.lane, ego)
+        return [v for v in env.road.vehicles
+                if v is not ego and getattr(v, "vid", None) is not None and v.vid >= 0
+                and vehicle_scores.get(v.vid, -np.inf) > threshold
+                and abs(_along(ego.lane, v)[0] - s_ego) <= self.react_range]
+
+    def away_lane(self, env, flagged: list) -> int | None:
+        """LANE_LEFT / LANE_RIGHT to the free neighbour lane furthest sideways from the nearest flagged vehicle."""
+        ego = env.vehicle
+        nearest = min(flagged, key=lambda v: float(np.linalg.norm(v.position - ego.position)))
+        here = abs(ego.lane.local_coordinates(nearest.position)[1])
+        best, best_dist = None, here + LATERAL_MARGIN
+        for action, lane_index in zip(("LANE_LEFT", "LANE_RIGHT"), self.neighbour_lanes(env)):
+            if lane_index is None:
+                continue
+            dist = abs(env.road.network.get_lane(lane_index).local_coordinates(nearest.position)[1])
+            if dist >= best_dist and self.lane_free(env, lane_index):
+                best, best_dist = ACTIONS[action], dist
+        return best
