@@ -14,7 +14,7 @@ each class in order), a stream apart from any dataset's ``SeedSequence(seed)``.
 Definitions (per mode, "reactive" and "passive"; dt is the policy step [s]):
 
 * **flag** at step t: the wrapper's ``anomaly_flag``, AS_t > threshold, AS_t the max causal
-  score over every scored vehicle, the ego included.
+  score over the other vehicles (the ego does not score itself: ``score_ego=False``).
 * **detection delay** [s] of an anomaly episode: ``t_d - onset``, ``t_d = t * dt`` of the first
   step with ``t * dt >= onset`` that is flagged while the frame's ground-truth label is not
   normal (abnormal, or the ignore band right after onset); the flagging vehicle may be any
@@ -109,7 +109,8 @@ def closed_loop_eval(detector: Detector, preset: Preset, behaviours: Sequence[st
     plan = episode_plan(preset, behaviours, episodes_per_class, normal_episodes, seed)
     base = {**base_config(preset), "ego": "agent", "background_vehicles": int(background_vehicles),
             "action": {"type": "DiscreteMetaAction", "target_speeds": list(TARGET_SPEEDS)}}
-    wrapper = AnomalyScoreWrapper(DividedHighwayEnv(config=base), detector, threshold=threshold, block=preset.block)
+    wrapper = AnomalyScoreWrapper(DividedHighwayEnv(config=base), detector, threshold=threshold, block=preset.block,
+                                  score_ego=False)
     egos = {"reactive": ReactiveEgo(), "passive": PassiveEgo()}
     records = []
     for i, (behaviour, scene, env_seed) in enumerate(plan):

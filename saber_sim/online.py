@@ -93,6 +93,7 @@ class AnomalyScoreWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         sensor_range: [m] score only vehicles within this distance of the ego's centre
             (``env.unwrapped.vehicle``); None scores every vehicle on the road.
         block: [m] lane-node block length; the one of the detector's training data.
+        score_ego: also score the controlled vehicle itself (False: an AV scoring the others).
 
     Vehicles are every vehicle of ``road.vehicles`` (the agent ego included), on a saber-sim
     road only those within ``[0, length]``; ids are :class:`~saber_sim.data.recorder.StableIds`
@@ -109,9 +110,11 @@ class AnomalyScoreWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         prefix: str = "",
         sensor_range: float | None = None,
         block: float = BLOCK,
+        score_ego: bool = True,
     ) -> None:
         gym.utils.RecordConstructorArgs.__init__(
-            self, detector=detector, threshold=threshold, prefix=prefix, sensor_range=sensor_range, block=block
+            self, detector=detector, threshold=threshold, prefix=prefix, sensor_range=sensor_range, block=block,
+            score_ego=score_ego,
         )
         gym.Wrapper.__init__(self, env)
         self.detector = detector if isinstance(detector, Detector) else detector()
@@ -123,6 +126,7 @@ class AnomalyScoreWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         if sensor_range is not None and not sensor_range > 0:
             raise ValueError(f"sensor_range must be > 0 [m] or None, got {sensor_range}")
         self.sensor_range = sensor_range
+        self.score_ego = score_ego
         self.block = block
         self.keys = {k: prefix + k for k in INFO_KEYS}
         self.dt: float | None = None  # [s] policy step, read from the env at each reset
@@ -165,6 +169,8 @@ class AnomalyScoreWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
     # -- internals ----------------------------------------------------------------------
     def _sensed(self, vehicles: list) -> list:
+        if not self.score_ego:
+            vehicles = [v for v in vehicles if v is not self.env.unwrapped.vehicle]
         if self.sensor_range is None or not vehicles:
             return list(vehicles)
         ego = self.env.unwrapped.vehicle.position

@@ -283,3 +283,20 @@ def test_recorder_starts_a_new_track_after_a_gap():
     v = env.road.vehicles[0]
     assert (row["vx"], row["vy"]) == pytest.approx(tuple(v.velocity))
     assert set(table.loc[table["t"] == 1, "vehicle_id"]) == set(range(1, len(env.road.vehicles)))
+
+
+def test_score_ego_false_leaves_the_controlled_vehicle_out():
+    import gymnasium as gym
+
+    import envs
+    from saber_sim.models.cvm import CVM
+    from saber_sim.online import AnomalyScoreWrapper
+
+    env = AnomalyScoreWrapper(gym.make(envs.ENV_ID, config={"ego": "agent", "background_vehicles": 2}).unwrapped,
+                              CVM(), threshold=1.0, score_ego=False)
+    env.reset(seed=0)
+    ego = env.unwrapped.vehicle
+    for _ in range(16):
+        _, _, _, _, info = env.step(1)
+    others = {v.vid for v in env.unwrapped.road.vehicles if v is not ego}
+    assert info["vehicle_scores"] and set(info["vehicle_scores"]) <= others
