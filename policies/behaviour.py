@@ -107,6 +107,15 @@ class Behaviour:
         """Integrate the driver's state over ``dt`` [s] and return True, or return False for the default."""
         return False
 
+    @classmethod
+    def ready(cls, driver, partner) -> bool:
+        """Whether the scene is in the situation this behaviour starts from (checked from the scheduled onset on).
+
+        The generator runs the scene normally first and moves the onset to the first
+        recorded step, at or after the scheduled one, where this holds. Default: always.
+        """
+        return True
+
     def label(self, t: float) -> int:
         """Label of the acting vehicle at time ``t`` [s]: ignore around onset, abnormal until the end."""
         if self.onset - IGNORE_BEFORE <= t < self.onset + IGNORE_AFTER:

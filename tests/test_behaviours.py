@@ -18,7 +18,7 @@ import envs
 import policies.anomalies  # noqa: F401  (registers the built-in behaviours)
 from envs.layouts import LAYOUTS
 from envs.road import RoadGeometry
-from policies.behaviour import IGNORE, IGNORE_AFTER, IGNORE_BEFORE, MAAD_CODES, REGISTRY, get_behaviour
+from policies.behaviour import IGNORE, IGNORE_AFTER, IGNORE_BEFORE, MAAD_CODES, REGISTRY, Behaviour, get_behaviour
 from saber_sim.data.generator import EpisodeTask, run_episode
 from saber_sim.data.presets import customise, get_preset
 
@@ -30,12 +30,13 @@ DT = 0.2  # [s] recording step
 ONSET = 3.5  # [s]
 K_ON = 18  # first recorded step after onset
 TAIL = 0.4  # [s] normal driving after a finite behaviour
+READY_SLACK = 10.0  # [s] a behaviour waiting for its situation (Behaviour.ready) may extend the episode
 
 
 def _run(name: str, seed: int, intensity: float, active: float) -> pd.DataFrame:
     total = ONSET + active + (0.0 if get_behaviour(name).until_end else TAIL)
     preset = customise(get_preset("tiny"), behaviours=(name,), intensity=(intensity, intensity),
-                       behaviour_duration=(active, active), episode_duration=(total, total), onset=(ONSET, ONSET),
+                       behaviour_duration=(active, active), episode_duration=(total, total + READY_SLACK), onset=(ONSET, ONSET),
                        tail=(TAIL, TAIL), duration_scale=1.0)
     return run_episode(preset, EpisodeTask(0, "test", name, np.random.SeedSequence(seed)))
 
@@ -107,8 +108,13 @@ def test_labels_mark_only_the_acting_vehicle_around_and_after_onset(name):
     assert len(others) and (others["label"] == 0).all() and (others["behavior"] == "normal").all()
     assert (a["behavior"] == name).all() and np.allclose(a["intensity"], 0.6)
     t = a["time_s"].to_numpy()
-    end = np.inf if cls.until_end else ONSET + 5.0
-    expected = np.select([t < ONSET - IGNORE_BEFORE, t < ONSET + IGNORE_AFTER, t < end], [0, IGNORE, 1], 0)
+    onset = ONSET
+    if cls.ready.__func__ is not Behaviour.ready.__func__:
+        # it starts at the first step, at or after the scheduled onset, where its situation holds
+        onset = t[np.argmax(a["label"].to_numpy() == IGNORE)] + IGNORE_BEFORE
+        assert onset >= ONSET - 1e-9
+    end = np.inf if cls.until_end else onset + 5.0
+    expected = np.select([t < onset - IGNORE_BEFORE - 1e-9, t < onset + IGNORE_AFTER - 1e-9, t < end], [0, IGNORE, 1], 0)
     expected[a["crashed"].to_numpy()] = IGNORE
     np.testing.assert_array_equal(a["label"].to_numpy(), expected)
     assert (expected == 1).sum() >= 5
@@ -267,10 +273,12 @@ def test_pushing_aside_drives_alongside_and_squeezes_into_the_partner(seed):
 def test_thwarting_blocks_the_overtaking_partner(seed):
     df = episode("thwarting", seed)
     a, p = track(df, 0), track(df, 1)
-    stop = end_step()
-    assert (window(ahead(a, p), K_ON, stop) > 0).all()  # the partner never gets past
-    blocked = window(same_lane(a, p), K_ON, stop) & (window(a["lane_id"], K_ON, stop) < a["lane_id"][K_ON])
-    speed_up = window(a["speed"], K_ON, stop).max() - a["speed"][K_ON]
+    k = a.index[a["label"] == IGNORE][0] + round(IGNORE_BEFORE / DT)  # onset: once the partner is close behind
+    stop = k + round(5.0 / DT)
+    assert 0 < ahead(a, p)[k] <= 20.0 + 1e-9
+    assert (window(ahead(a, p), k, stop) > 0).all()  # the partner never gets past
+    blocked = window(same_lane(a, p), k, stop) & (window(a["lane_id"], k, stop) < a["lane_id"][k])
+    speed_up = window(a["speed"], k, stop).max() - a["speed"][k]
     assert blocked.any()  # moved over in front of the partner in the passing lane
     assert speed_up > 1.0
 

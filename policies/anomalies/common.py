@@ -45,6 +45,12 @@ def interaction(speed: float, gap: float, closing: float, time_headway: float, j
     return -ACC * (wanted / utils.not_zero(max(gap, 0.0))) ** 2
 
 
+def gap_along(rear: Vehicle, front: Vehicle) -> float:
+    """[m] how far ``front`` is ahead of ``rear`` along ``front``'s lane (centre to centre, by position)."""
+    lane = front.road.network.get_lane(lane_by_position(front.road.network, front.position))
+    return lane.local_coordinates(front.position)[0] - lane.local_coordinates(rear.position)[0]
+
+
 class Anomaly(Behaviour):
     """Base of the built-in behaviours: intensity scale, onset lane and lane-following commands.
 

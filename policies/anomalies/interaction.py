@@ -7,7 +7,7 @@ from __future__ import annotations
 
 from highway_env.road.road import LaneIndex
 
-from policies.anomalies.common import LENGTH, PartnerAnomaly
+from policies.anomalies.common import LENGTH, PartnerAnomaly, gap_along
 from policies.behaviour import register
 
 ALIGN_GAIN = 1.0  # [1/s2] pushing aside: acceleration per metre behind the partner
@@ -75,7 +75,12 @@ class Thwarting(PartnerAnomaly):
     name = "thwarting"
     layouts = ("overtaken",)
     duration_range = (3.0, 6.0)  # [s]
-    latest_onset = 4.0  # [s] the partner closes in from 30-60 m behind within ~5-20 s
+    latest_onset = 4.0  # [s] earliest the partner can be close behind
+    reach = 20.0  # [m] the behaviour starts once the partner is this close behind (centre distance)
+
+    @classmethod
+    def ready(cls, driver, partner) -> bool:
+        return 0.0 < gap_along(partner, driver) <= cls.reach
 
     @property
     def margin(self) -> float:
@@ -165,6 +170,11 @@ class AggressiveOvertaking(_CutIn):
     layouts = ("overtake",)
     duration_range = (4.0, 7.0)  # [s] passing from 25-50 m behind takes 3-6 s
     latest_onset = 4.0  # [s] before a normal overtake of the slower partner would be over
+    reach = 25.0  # [m] the behaviour starts once the partner is this close ahead (centre distance)
+
+    @classmethod
+    def ready(cls, driver, partner) -> bool:
+        return 0.0 < gap_along(driver, partner) <= cls.reach
 
     @property
     def cut_headway(self) -> float:

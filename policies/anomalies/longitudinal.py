@@ -24,7 +24,7 @@ class Tailgating(PartnerAnomaly):
 
     name = "tailgating"
     layouts = ("following",)
-    duration_range = (5.0, 9.0)  # [s]
+    duration_range = (8.0, 14.0)  # [s] closing up from a normal gap takes 3-6 s, then it sits on the bumper
 
     @property
     def time_headway(self) -> float:

@@ -20,7 +20,7 @@ from tqdm.auto import tqdm
 
 from envs.divided_highway import DividedHighwayEnv
 from envs.layouts import NORMAL_LAYOUTS
-from policies.behaviour import IGNORE_BEFORE, get_behaviour
+from policies.behaviour import IGNORE_BEFORE, Behaviour, get_behaviour
 from saber_sim.atomic import atomic_dir
 from saber_sim.data.presets import Preset
 from saber_sim.data.recorder import Recorder
@@ -101,14 +101,42 @@ def run_episode(preset: Preset, task: EpisodeTask) -> pd.DataFrame:
     ends one step after a crash.
     """
     rng = np.random.default_rng(task.seed)
-    config = scene_config(preset, task.behaviour, rng)
+    drawn = scene_config(preset, task.behaviour, rng)
     env = _env(preset)
     for _ in range(MAX_REDRAWS):
         env_seed = int(rng.integers(2**31 - 1))
-        df = _simulate(env, preset, task, config, env_seed)
+        config = drawn if task.behaviour == "normal" else _when_ready(env, preset, drawn, env_seed)
+        df = None if config is None else _simulate(env, preset, task, config, env_seed)
         if df is not None:
             return df
     raise RuntimeError(f"episode {task.episode_id} ({task.behaviour}): no valid scene in {MAX_REDRAWS} draws")
+
+
+def _when_ready(env: DividedHighwayEnv, preset: Preset, config: dict, env_seed: int) -> dict | None:
+    """``config`` with the onset moved to when the behaviour's situation holds (``Behaviour.ready``).
+
+    The scene is first run without the behaviour (driving before onset is the same either
+    way); the onset becomes the first step at or after the drawn one where ``ready`` holds,
+    and the episode is extended by the delay within the preset's longest episode. None if
+    the situation never comes, or leaves less than 1 s of anomaly.
+    """
+    scene = config["scene"]
+    cls = get_behaviour(scene["behaviour"])
+    if cls.ready.__func__ is Behaviour.ready.__func__:
+        return config
+    env.reset(seed=env_seed, options={"config": {**base_config(preset), **config, "scene": {**scene, "behaviour": None}}})
+    subject, partner = env.road.vehicles[0], env.road.vehicles[1]
+    longest = preset.episode_duration[1]
+    for t in range(int(round(longest * preset.policy_frequency))):
+        now = t * preset.dt
+        if now >= scene["onset"] and cls.ready(subject, partner):
+            tail = config["duration"] - scene["onset"] - scene["behaviour_duration"]
+            active = min(scene["behaviour_duration"], longest - now - tail)
+            if active < 1.0:
+                return None
+            return {"duration": now + active + tail, "scene": {**scene, "onset": now, "behaviour_duration": active}}
+        env.advance()
+    return None
 
 
 def _simulate(env: DividedHighwayEnv, preset: Preset, task: EpisodeTask, config: dict, env_seed: int):
