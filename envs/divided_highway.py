@@ -119,8 +119,13 @@ class DividedHighwayEnv(AbstractEnv):
         return v
 
     def _free(self, lane, s: float, gap: float = MIN_SPAWN_GAP) -> bool:
-        p = lane.position(s, 0.0)
-        return all(np.linalg.norm(v.position - p) >= gap for v in self.road.vehicles)
+        """Whether a vehicle fits at ``s`` on ``lane``: ``gap`` [m] from others in that lane, clear of the rest."""
+        for v in self.road.vehicles:
+            s_v, r_v = lane.local_coordinates(v.position)
+            in_lane = abs(r_v) < lane.width_at(s_v) / 2
+            if abs(s_v - s) < (gap if in_lane else 2 * v.LENGTH):
+                return False
+        return True
 
     def _spawn_background(self, rng: np.random.Generator, pop: DriverDistribution, first_vid: int) -> None:
         geo = self.geometry

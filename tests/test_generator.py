@@ -52,7 +52,7 @@ def test_normal_splits_are_clean(tiny_dataset):
         assert (df["label"] == 0).all() and (df["behavior"] == "normal").all()
         assert not df["crashed"].any() and df["on_road"].all()
         steps = df.groupby("episode_id")["t"].max() + 1
-        assert steps.between(25, 40).all()
+        assert steps.between(25, 80).all()
 
 
 def test_only_the_acting_vehicle_is_labelled(tiny_dataset):
@@ -124,3 +124,14 @@ def test_vx_vy_are_position_differences(tiny_dataset):
     dx = g["x"].diff() / 0.2
     ok = dx.notna()
     np.testing.assert_allclose(df.loc[ok, "vx"], dx[ok], atol=1e-9)
+
+
+def test_generating_data_does_not_import_torch(tmp_path):
+    import subprocess
+    import sys
+
+    code = ("import sys; from saber_sim.cli import main; "
+            f"main(['generate', '--preset', 'tiny', '--train-episodes', '1', '--out', r'{tmp_path / 'ds'}', '--no-progress']); "
+            "assert 'torch' not in sys.modules, 'torch was imported'")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr

@@ -86,7 +86,7 @@ PRESETS: dict[str, Preset] = {
         Preset("maad", 1, train_episodes=80, val_episodes=16, test_normal_episodes=25, test_per_class=5,
                duration_scale=0.75),
         Preset("tiny", 1, train_episodes=6, val_episodes=3, test_normal_episodes=2, test_per_class=1,
-               episode_duration=(5.0, 8.0), onset=(2.0, 3.0), tail=(0.4, 1.0), duration_scale=0.5),
+               episode_duration=(5.0, 16.0), onset=(2.0, 3.0), tail=(0.4, 1.0), duration_scale=0.5),
         Preset("traffic", 1, train_episodes=40, val_episodes=8, test_normal_episodes=11, test_per_class=3,
                background_vehicles=28, road=RoadGeometry(length=1600.0), background_range=600.0),
         Preset("maad4x", 1, train_episodes=320, val_episodes=64, test_normal_episodes=100, test_per_class=20),
