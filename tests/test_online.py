@@ -202,8 +202,11 @@ def test_vehicles_appearing_and_leaving_keep_memory_bounded():
     env.reset(seed=1)
     ids_of = {}  # vehicle object -> id: ids are stable
     seen, returned = set(env.tracks), set()
+    blinded = False
     for step in range(1, 100):
-        env.sensor_range = 1e-3 if step == 20 else 40.0  # a blind step: only the ego stays in range
+        blind = not blinded and len(env.tracks) > 1  # one blind step: only the ego stays in range
+        blinded |= blind
+        env.sensor_range = 1e-3 if blind else 40.0
         before = set(env.tracks)
         *_, terminated, truncated, info = env.step(1)
         sensed = [v for v in _select_like(env)(env.unwrapped.road.vehicles) if 0 <= v.position[0] <= SHORT_ROAD.length]
