@@ -1,7 +1,9 @@
 """Versioned dataset presets. A published preset is frozen: changing one means a new version.
 
-``maad-v1`` matches MAAD's scale: 80 normal train scenes, 66 test scenes (11 normal, 5 per
-anomaly class), two interacting vehicles, 25-127 steps at 5 Hz.
+``maad-v1`` matches MAAD's scale: 80 normal train scenes (16 more for validation), two
+interacting vehicles, 25-127 steps at 5 Hz; its test split has 5 episodes per anomaly class
+and 25 normal ones (80 scenes, MAAD has 66), so that normal frames make up about as large a
+share as in MAAD's test split (~85 %).
 """
 from __future__ import annotations
 
