@@ -5,7 +5,6 @@ import json
 
 import numpy as np
 import pytest
-import torch
 from highway_env.vehicle.kinematics import Vehicle
 
 from envs.divided_highway import DividedHighwayEnv
@@ -20,14 +19,6 @@ from saber_sim.models.cvm import CVM
 pytestmark = pytest.mark.filterwarnings("ignore::UserWarning")
 SUMMARY_KEYS = {"episodes", "detected", "detection_delay", "false_alarms_per_hour", "collision_rate", "min_ttc",
                 "mean_min_ttc"}
-
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
 
 
 def _scene(ego_lane: int, others: list[tuple[tuple[str, str], int, float, float, int]]) -> DividedHighwayEnv:

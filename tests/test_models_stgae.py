@@ -65,15 +65,6 @@ def _frames(**kw):
 TINY = {"epochs": 3, "batch_size": 16, "progress": False}
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    """One torch thread: the test machines' two cores are shared."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 @pytest.fixture(scope="module")
 def train_frames():
     return _frames(n_episodes=3, steps=30)

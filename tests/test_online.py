@@ -7,7 +7,6 @@ from dataclasses import asdict, replace
 import gymnasium as gym
 import numpy as np
 import pytest
-import torch
 from gymnasium.utils.env_checker import check_env
 
 import envs
@@ -29,14 +28,6 @@ DETECTORS = {"cvm": CVM, "saber-vae": SaberVAE}
 PER_VEHICLE = ("X", "C", "L", "L_mask", "present", "label", "vehicle_id")  # FrameTensors fields with a vehicle axis
 
 pytestmark = pytest.mark.filterwarnings("ignore::UserWarning")
-
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
 
 
 def _wrapped(config: dict | None = None, detector=None, env_id: str = envs.ENV_ID, threshold: float = 1.0,

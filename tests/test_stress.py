@@ -21,7 +21,6 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
-import torch
 from sklearn.metrics import roc_auc_score
 
 from envs.divided_highway import DividedHighwayEnv
@@ -41,7 +40,6 @@ from saber_sim.stress import (
 )
 from saber_sim.training import train_run
 
-torch.set_num_threads(1)
 ROOT = Path(__file__).resolve().parents[1]
 PLUGINS = {cls.__name__: f"policies.extra_anomalies:{cls.__name__}"
            for cls in (SuddenBraking, Reversing, ErraticSpeeding)}
