@@ -2,8 +2,8 @@
 
     python benchmarks/realism.py --data data/maad [--split train]
 
-Prints the speed spread, lateral lane-keeping spread (SDLP), lane-change rate and the
-time-headway distribution of followers, for comparison with naturalistic highway data.
+Prints the speed spread, lateral lane-keeping spread (SDLP), lane-change rate, the hardest
+braking and the time-headway distribution of followers, for comparison with naturalistic highway data.
 """
 from __future__ import annotations
 
@@ -63,6 +63,9 @@ def main() -> None:
     print(f"within-driver speed std {df.groupby(['episode_id', 'vehicle_id'])['speed'].std().mean():.2f} m/s")
     print(f"lateral lane-keeping spread (SDLP, mean per-vehicle std of the lane offset): {sdlp:.2f} m")
     print(f"lane changes: {lane_change_rate(df, dt):.2f} per vehicle-minute")
+    acc = df.sort_values("t").groupby(["episode_id", "vehicle_id"])["speed"].diff() / dt
+    print(f"hardest braking of any driver: {acc.min():.1f} m/s2 (p0.1 {acc.quantile(0.001):.2f}, "
+          f"p99.9 {acc.quantile(0.999):.2f} m/s2)")
     if len(th):
         q = np.percentile(th, [10, 50, 90])
         print(f"time headway of followers (<100 m): n={len(th)}, p10/median/p90 = {q[0]:.2f}/{q[1]:.2f}/{q[2]:.2f} s, "

@@ -221,15 +221,12 @@ def cmd_closed_loop(args) -> int:
     if args.checkpoint is not None:
         if args.preset is not None:
             raise ValueError("--preset goes with --model; a checkpoint's scenes follow its stored dataset config")
-        from saber_sim.models import load_checkpoint, load_detector
-        from saber_sim.stress import preset_from_config
-        from saber_sim.training import CHECKPOINT
+        from saber_sim.models import detector_from_checkpoint
+        from saber_sim.stress import trained_preset
+        from saber_sim.training import load_finished_run
 
-        path = Path(args.checkpoint) / CHECKPOINT if Path(args.checkpoint).is_dir() else Path(args.checkpoint)
-        meta = load_checkpoint(path).get("dataset")
-        if not meta or "config" not in meta:
-            raise ValueError(f"{path} stores no dataset generation config; train it on a generated dataset")
-        preset, detector = preset_from_config(meta["config"]), load_detector(path)
+        path, ckpt = load_finished_run(args.checkpoint)
+        preset, detector = trained_preset(ckpt, path), detector_from_checkpoint(ckpt)
     else:
         from saber_sim.data.presets import get_preset
         from saber_sim.models import detector_class

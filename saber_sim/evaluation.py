@@ -23,29 +23,24 @@ from sklearn.metrics import roc_curve
 
 from saber_sim.atomic import write_atomic, write_text
 from saber_sim.data.io import dataset_geometry, read_dataset, read_meta
-from saber_sim.features import frame_tensors, gather, window_starts
+from saber_sim.features import FrameTensors, frame_tensors, gather, window_starts
 from saber_sim.metrics import INTENSITY_BINS, frame_table, join_scores, run_metrics, summarise, table1, table3, to_markdown
-from saber_sim.models import load_checkpoint, load_detector
-from saber_sim.scoring import score_table
-from saber_sim.training import CHECKPOINT, check_compatible
+from saber_sim.models import detector_from_checkpoint
+from saber_sim.scoring import score_frames
+from saber_sim.training import check_compatible, load_finished_run
 
 SCORE_COLUMNS = ["episode_id", "t", "model", "seed", "score"]
 
 
-def score_runs(data: str | Path, runs: list[str | Path]) -> tuple[pd.DataFrame, pd.DataFrame, dict]:
-    """Frame and vehicle scores of every run on the test split, and the loaded detectors by run."""
-    meta = read_meta(data)
-    test = read_dataset(data, ("test",))["test"]
+def score_runs(meta: dict, tensors: FrameTensors, runs: list[str | Path]) -> tuple[pd.DataFrame, pd.DataFrame, dict]:
+    """Frame and vehicle scores of every run on the test split's ``tensors``, and the loaded detectors by run."""
     frames, vehicles, detectors = [], [], {}
     for run in runs:
-        path = Path(run) / CHECKPOINT if Path(run).is_dir() else Path(run)
-        ckpt = load_checkpoint(path)
+        path, ckpt = load_finished_run(run)
         check_compatible(ckpt, meta, path)
-        if not ckpt.get("complete", True):
-            raise ValueError(f"{path} is an unfinished training run; finish it with train.py --resume")
-        det = load_detector(path)
+        det = detector_from_checkpoint(ckpt)
         seed = int(ckpt.get("seed", 0))
-        f, v = score_table(det, test, float(meta["dt"]))
+        f, v = score_frames(det, tensors)
         frames.append(f.assign(model=det.name, seed=seed))
         vehicles.append(v.assign(model=det.name, seed=seed))
         detectors[(det.name, seed)] = det
@@ -71,7 +66,8 @@ def evaluate(data: str | Path, runs: list[str | Path], out: str | Path, extra_sc
     out.mkdir(parents=True, exist_ok=True)
     meta = read_meta(data)
     test = read_dataset(data, ("test",))["test"]
-    frames, vehicles, detectors = score_runs(data, runs)
+    tensors = frame_tensors(test, float(meta["dt"]))
+    frames, vehicles, detectors = score_runs(meta, tensors, runs)
     outside = [read_scores(p) for p in extra_scores]
     scores = pd.concat([frames[SCORE_COLUMNS], *outside], ignore_index=True)
     if scores.empty:
@@ -96,12 +92,12 @@ def evaluate(data: str | Path, runs: list[str | Path], out: str | Path, extra_sc
     write_parquet(out / "scores.parquet", labelled)
     write_parquet(out / "vehicle_scores.parquet", vehicles)
     if plots:
-        write_plots(out, data, test, labels, scores, detectors, episodes)
+        write_plots(out, data, test, tensors, labels, scores, detectors, episodes)
     return {"table1": t1, "table3": t3, "table3_intensity": t3i, "report": report}
 
 
-def write_plots(out: Path, data, test: pd.DataFrame, labels: pd.DataFrame, scores: pd.DataFrame,
-                detectors: dict, episodes: list[int] | None) -> None:
+def write_plots(out: Path, data, test: pd.DataFrame, tensors: FrameTensors, labels: pd.DataFrame,
+                scores: pd.DataFrame, detectors: dict, episodes: list[int] | None) -> None:
     """ROC curves (first run of each model), chosen episodes' score curves, the latent space."""
     from saber_sim.plots import plot_episode_scores, plot_latent, plot_roc
 
@@ -120,7 +116,7 @@ def write_plots(out: Path, data, test: pd.DataFrame, labels: pd.DataFrame, score
         plot_episode_scores(test, run, ep, geometry, out / "episodes" / f"{best}_episode{ep}.png")
     for (name, seed), det in detectors.items():
         if hasattr(det, "window_latents"):
-            lat, abnormal = test_latents(det, test, float(read_meta(data)["dt"]))
+            lat, abnormal = test_latents(det, tensors)
             plot_latent(lat, abnormal, out / f"latent_{name}_seed{seed}.png")
             break
 
@@ -136,9 +132,8 @@ def default_episodes(labels: pd.DataFrame, k: int = 3) -> list[int]:
     return chosen[:k]
 
 
-def test_latents(det, test: pd.DataFrame, dt: float) -> tuple[np.ndarray, np.ndarray]:
+def test_latents(det, frames: FrameTensors) -> tuple[np.ndarray, np.ndarray]:
     """Latent of each vehicle at each test window's last step, and whether that step is abnormal."""
-    frames = frame_tensors(test, dt)
     starts = window_starts(frames, det.window)
     lat, abnormal = [], []
     for i in range(0, len(starts), 512):
@@ -179,9 +174,3 @@ def plain(x):
 def write_parquet(path: Path, df: pd.DataFrame) -> Path:
     """Atomically write a table as parquet."""
     return write_atomic(path, lambda tmp: df.to_parquet(tmp, index=False))
-
-
-def checkpoint_meta(run: str | Path) -> dict:
-    """The dataset meta stored in a run's checkpoint (for regenerating matching scenes)."""
-    path = Path(run) / CHECKPOINT if Path(run).is_dir() else Path(run)
-    return load_checkpoint(path)["dataset"]

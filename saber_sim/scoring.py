@@ -1,10 +1,9 @@
 """Score a dataset table with a detector: per-vehicle and frame score tables (offline or causal)."""
 from __future__ import annotations
 
-import numpy as np
 import pandas as pd
 
-from saber_sim.features import frame_scores, frame_tensors, vehicle_score_table
+from saber_sim.features import FrameTensors, frame_scores, frame_tensors, vehicle_score_table
 from saber_sim.models.base import Detector
 
 
@@ -15,13 +14,13 @@ def score_table(detector: Detector, table: pd.DataFrame, dt: float, causal: bool
     ``causal`` scores step t from the window ending at t (the online score); otherwise the
     paper's offline mean over all windows containing t. Unscored steps have NaN scores.
     """
-    frames = frame_tensors(table, dt, n_slots)
+    return score_frames(detector, frame_tensors(table, dt, n_slots), causal)
+
+
+def score_frames(detector: Detector, frames: FrameTensors, causal: bool = False) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """:func:`score_table` of tensors already built (score many detectors on one split)."""
     per_vehicle = detector.causal_vehicle_scores(frames) if causal else detector.score_vehicles(frames)
     frame = pd.DataFrame({"episode_id": frames.episode_id, "t": frames.t, "score": frame_scores(per_vehicle)})
     vehicles = vehicle_score_table(frames, per_vehicle).drop(columns="label")
     return frame, vehicles
 
-
-def finite_fraction(scores: pd.DataFrame) -> float:
-    """Share of rows with a finite score (for reports)."""
-    return float(np.isfinite(scores["score"].to_numpy(float)).mean()) if len(scores) else 0.0

@@ -31,10 +31,10 @@ from saber_sim.data.presets import Preset, customise
 from saber_sim.atomic import write_text
 from saber_sim.evaluation import plain, write_parquet
 from saber_sim.metrics import INTENSITY_BINS, frame_table, run_metrics, table1, table3, to_markdown
-from saber_sim.models import load_checkpoint, load_detector
+from saber_sim.models import detector_from_checkpoint
 from saber_sim.models.base import Detector
 from saber_sim.scoring import score_table
-from saber_sim.training import CHECKPOINT
+from saber_sim.training import load_finished_run
 
 FORMAT = "saber-sim-stress-v1"
 SNAKE_CASE = re.compile(r"[a-z][a-z0-9]*(_[a-z0-9]+)*")
@@ -124,6 +124,14 @@ def preset_from_config(config: dict) -> Preset:
     return Preset(**kw)
 
 
+def trained_preset(ckpt: dict, where: str | Path) -> Preset:
+    """The generation preset stored in a run's checkpoint (its dataset's ``meta.json``)."""
+    meta = ckpt.get("dataset")
+    if not meta or "config" not in meta:
+        raise ValueError(f"{where} stores no dataset generation config; train it with train.py on a generated dataset")
+    return preset_from_config(meta["config"])
+
+
 def _tuples(d: dict) -> dict:
     return {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
 
@@ -191,15 +199,10 @@ def stress_test(checkpoint: str | Path, behaviour_spec: str, episodes: int = 50,
     ``out/scores.parquet`` the labelled frame scores) holds the paper's metrics (fractions),
     the frame counts, the AUROC per intensity bin and one entry per :data:`REPORT_SECTIONS`.
     """
-    path = Path(checkpoint) / CHECKPOINT if Path(checkpoint).is_dir() else Path(checkpoint)
-    ckpt = load_checkpoint(path)
-    if not ckpt.get("complete", True):
-        raise ValueError(f"{path} is an unfinished training run; finish it with train.py --resume")
-    meta = ckpt.get("dataset")
-    if not meta or "config" not in meta:
-        raise ValueError(f"{path} stores no dataset generation config; train it with train.py on a generated dataset")
+    path, ckpt = load_finished_run(checkpoint)
+    meta = ckpt.get("dataset") or {}
+    base = trained_preset(ckpt, path)
     cls = load_behaviour(behaviour_spec)
-    base = preset_from_config(meta["config"])
     normal = default_normal_episodes(base, episodes) if normal_episodes is None else normal_episodes
     preset = stress_preset(base, cls.name, episodes, normal, intensity)
     entropy = episode_entropy(seed)
@@ -207,7 +210,7 @@ def stress_test(checkpoint: str | Path, behaviour_spec: str, episodes: int = 50,
         test = generate_tables(preset, entropy, progress=progress)["test"]
     except ValueError as err:
         raise ValueError(f"{behaviour_spec}: generating its episodes failed: {err}") from err
-    detector = load_detector(path)
+    detector = detector_from_checkpoint(ckpt)
     frames, _ = score_table(detector, test, float(meta["dt"]))
     labels = frame_table(test)
     run = {"model": detector.name, "seed": int(ckpt.get("seed", 0))}

@@ -15,7 +15,7 @@ import numpy as np
 
 from saber_sim.data.io import read_dataset, read_meta
 from saber_sim.features import FrameTensors, frame_tensors
-from saber_sim.models import detector_class, load_checkpoint, load_detector
+from saber_sim.models import detector_class, detector_from_checkpoint, load_checkpoint
 from saber_sim.models.base import Detector
 
 CHECKPOINT = "checkpoint.pt"
@@ -46,12 +46,10 @@ def load_splits(data: str | Path, splits=("train", "val")) -> dict[str, FrameTen
 def train_run(name: str, data: str | Path, out: str | Path, *, seed: int = 0, epochs: int | None = None,
               device: str = "cpu", resume: bool = False, progress: bool = True, **train_overrides: Any) -> Path:
     """Train ``name`` on ``data``'s train split (val for early stopping and the threshold); returns the checkpoint."""
-    out = Path(out)
-    path = out / CHECKPOINT
+    path = Path(out) / CHECKPOINT
     meta = read_meta(data)
     if path.exists() and not resume:
         raise FileExistsError(f"{path} exists; pass --resume to continue it or choose another --out")
-    splits = load_splits(data)
     previous = None
     if resume:
         if not path.exists():
@@ -62,9 +60,10 @@ def train_run(name: str, data: str | Path, out: str | Path, *, seed: int = 0, ep
             return path
         if previous["model"] != name:
             raise ValueError(f"--resume: {path} is a {previous['model']!r} run, not {name!r}")
-        det = load_detector(path)
+        det = detector_from_checkpoint(previous)
     else:
         det = make_detector(name, epochs=epochs, seed=seed, device=device, progress=progress, **train_overrides)
+    splits = load_splits(data)
     extra = {"dataset": meta, "seed": seed}
     if not hasattr(det, "training_state"):
         det.fit(splits["train"], splits["val"])
@@ -77,6 +76,21 @@ def train_run(name: str, data: str | Path, out: str | Path, *, seed: int = 0, ep
         extra["history"] = [list(map(_plain, h)) for h in det.history]
     det.save(path, **extra, complete=True)
     return path
+
+
+def checkpoint_path(run: str | Path) -> Path:
+    """The checkpoint of a run folder, or the given file itself."""
+    run = Path(run)
+    return run / CHECKPOINT if run.is_dir() else run
+
+
+def load_finished_run(run: str | Path) -> tuple[Path, dict]:
+    """``(path, checkpoint)`` of a finished run; a clear error for an unfinished one."""
+    path = checkpoint_path(run)
+    ckpt = load_checkpoint(path)
+    if not ckpt.get("complete", True):
+        raise ValueError(f"{path} is an unfinished training run; finish it with train.py --resume")
+    return path, ckpt
 
 
 def check_compatible(ckpt: dict, meta: dict, where: str | Path) -> None:

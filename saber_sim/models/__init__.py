@@ -37,7 +37,11 @@ def available() -> list[str]:
 
 def load_detector(path) -> Detector:
     """Rebuild a detector from a checkpoint written by :meth:`Detector.save`."""
-    ckpt = load_checkpoint(path)
+    return detector_from_checkpoint(load_checkpoint(path))
+
+
+def detector_from_checkpoint(ckpt: dict) -> Detector:
+    """Rebuild a detector from a loaded checkpoint dict (see :func:`load_checkpoint`)."""
     det = detector_class(ckpt["model"]).from_config(ckpt["config"])
     det.load_state(ckpt["state"])
     det.threshold_ = ckpt["threshold"]
