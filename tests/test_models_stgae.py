@@ -309,6 +309,18 @@ def test_kde_scores_an_abrupt_lateral_jump_higher_and_locally(stgae_kde):
     np.testing.assert_allclose(jump[far], normal[far], rtol=1e-6)
 
 
+def test_kde_of_distinct_codes_equals_the_exact_density_of_every_code(stgae_kde):
+    from scipy.special import logsumexp
+
+    codes = stgae_kde.train_codes_.double().numpy()
+    assert len(np.unique(codes, axis=0)) < len(codes) / 3  # overlapping windows repeat codes
+    queries = stgae_kde.latent_codes(_frames(n_episodes=1, seed=4, jump_at=10)).astype(np.float64)
+    h, dim = stgae_kde.config.bandwidth, codes.shape[1]
+    d2 = ((queries[:, None, :] - codes[None]) ** 2).sum(-1)
+    log_density = logsumexp(-d2 / (2 * h * h), axis=1) - np.log(len(codes)) - dim / 2 * np.log(2 * np.pi * h * h)
+    np.testing.assert_allclose(stgae_kde.score_codes(queries), -log_density, rtol=1e-9)
+
+
 @pytest.mark.parametrize("which", ["stgae", "stgae_kde"])
 def test_save_load_gives_identical_scores(which, request, tmp_path):
     det = request.getfixturevalue(which)

@@ -19,7 +19,8 @@ observed displacement (capped at ``MAX_NLL`` per entry, as MAAD's loss), average
   a 5-d latent code; a Gaussian KDE (bandwidth 0.04419) over those codes scores a code by its
   negative log density.
 
-Where the code departs from MAAD's: the time-as-channels reshape is a ``permute`` (MAAD used
+Where the code departs from MAAD's: the KDE is evaluated exactly (:class:`GaussianKDE`), not
+by scikit-learn's tree bounds, which are inexact far from the data; the time-as-channels reshape is a ``permute`` (MAAD used
 ``.view``, which scrambles axes, in the network and for the KDE codes); windows are batched
 (128 per forward, BatchNorm over the batch; MAAD ran one window at a time and accumulated 128
 losses); agent slots are padded, so absent agents are zeroed after the ST-GCN layer (the
@@ -42,7 +43,6 @@ from typing import Any
 
 import numpy as np
 import torch
-from sklearn.neighbors import KernelDensity
 from torch import Tensor, nn
 
 from saber_sim.features import FrameTensors, scatter_window_scores, window_starts
@@ -199,6 +199,50 @@ class STGAEKDEConfig(STGAENetConfig):
     bandwidth: float = 0.04419  #: Gaussian KDE bandwidth [latent units]
 
 
+class GaussianKDE:
+    """Gaussian kernel density estimate, evaluated exactly over every training point.
+
+    The same estimator as scikit-learn's ``KernelDensity(kernel="gaussian")``, which MAAD used,
+    but without its tree bounds: those misestimate the log density of points far from the
+    data (scikit-learn issues #7492 and #27186; measured here up to tens of nats off on
+    STGAE codes), which is exactly where an anomaly score lives. Identical points are held
+    once with their count as weight, which leaves the density unchanged.
+    """
+
+    #: query x training-point pairs per chunk of the distance matrix (float64: 32 MiB)
+    PAIRS_PER_CHUNK = 1 << 22
+
+    def __init__(self, bandwidth: float) -> None:
+        if bandwidth <= 0:
+            raise ValueError(f"bandwidth must be > 0, got {bandwidth}")
+        self.bandwidth = bandwidth
+        self.points_: Tensor | None = None  #: (M', d) float64 distinct training points
+        self.log_weights_: Tensor | None = None  #: (M',) log counts
+        self.log_norm_: float = 0.0
+
+    def fit(self, points: np.ndarray) -> GaussianKDE:
+        """Fit on ``points`` (M, d)."""
+        unique, counts = np.unique(np.asarray(points, np.float64), axis=0, return_counts=True)
+        self.points_ = torch.from_numpy(unique)
+        self.log_weights_ = torch.from_numpy(np.log(counts.astype(np.float64)))
+        d = unique.shape[1]
+        self.log_norm_ = math.log(counts.sum()) + d / 2 * math.log(2 * math.pi * self.bandwidth**2)
+        return self
+
+    def score_samples(self, queries: np.ndarray) -> np.ndarray:
+        """Log density at each row of ``queries`` (Q, d) -> (Q,)."""
+        if self.points_ is None:
+            raise RuntimeError("GaussianKDE: call fit() first")
+        # overlapping windows repeat codes: evaluate each distinct query once
+        unique, inverse = np.unique(np.asarray(queries, np.float64), axis=0, return_inverse=True)
+        chunk = max(1, self.PAIRS_PER_CHUNK // len(self.points_))
+        scale = -0.5 / self.bandwidth**2
+        out = [torch.logsumexp(torch.cdist(q, self.points_).square() * scale + self.log_weights_, dim=1)
+               for q in torch.from_numpy(unique).split(chunk)]
+        log_density = torch.cat(out).numpy() - self.log_norm_
+        return log_density[inverse.reshape(-1)]
+
+
 class _STGAEBase(TorchDetector):
     """Shared network and NLL training; subclasses define the score."""
 
@@ -298,7 +342,7 @@ class STGAEKDE(_STGAEBase):
     def __init__(self, config: STGAEKDEConfig | None = None, train: TrainConfig | dict[str, Any] | None = None) -> None:
         super().__init__(config, train)
         self.train_codes_: Tensor | None = None  #: (M, 5) float32 latent codes of the train set
-        self.kde_: KernelDensity | None = None
+        self.kde_: GaussianKDE | None = None
         self.kde_fit_seconds_: float | None = None  #: wall time of the last KDE fit [s]
 
     @property
@@ -314,7 +358,7 @@ class STGAEKDE(_STGAEBase):
     def fit_kde(self, codes: Tensor) -> None:
         """Fit the KDE on ``codes`` (M, 5) and keep them for :meth:`state`; times the fit."""
         start = time.perf_counter()
-        self.kde_ = KernelDensity(kernel="gaussian", bandwidth=self.config.bandwidth).fit(codes.double().numpy())
+        self.kde_ = GaussianKDE(self.config.bandwidth).fit(codes.double().numpy())
         self.kde_fit_seconds_ = time.perf_counter() - start
         self.train_codes_ = codes
 
@@ -333,7 +377,7 @@ class STGAEKDE(_STGAEBase):
         """Negative log density under the KDE of codes ``(M, 5)`` -> ``(M,)`` (the timed scoring step)."""
         if self.kde_ is None:
             raise RuntimeError(f"{self.name}: the KDE is not fitted; call fit() or load a checkpoint")
-        return -self.kde_.score_samples(np.asarray(codes, np.float64))
+        return -self.kde_.score_samples(codes)
 
     def errors(self, module: nn.Module, x: WindowTensors) -> Tensor:
         """KDE score per (step, agent) ``(B, T, N)``; NaN for absent agents."""
