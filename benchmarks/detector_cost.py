@@ -16,17 +16,15 @@ step, which would score the whole train set.
 
 Reported per size:
 
-- STGAE-KDE: train codes (one per present step and agent of every train window), KDE fit time
+- STGAE-KDE: train codes (one per present step and agent of every train window) and how many
+  of them are distinct (the exact KDE sums over those, weighted by their counts), KDE fit time
   [s], and offline scoring time per 1000 windows: the network's codes of every scoring window
-  (``latent_codes``), plus ``score_codes`` (``KernelDensity.score_samples``) timed on a random
-  ``--kde-codes`` of those codes and scaled to all of them. These are the two steps
-  ``score_vehicles`` runs per batch; timing the KDE on every code would take over 20 minutes at
-  16x, and its time per code is steady (it grows linearly with the train codes);
+  (``latent_codes``) plus their log density (``score_codes``), the two steps ``score_vehicles``
+  runs per batch;
 - SABeR-VAE: offline scoring time (``score_vehicles``) per 1000 windows on the whole scoring
   set (best of 5) and training time per epoch.
 
-Times are wall clock on this machine with ``--threads`` torch threads (scikit-learn's KDE is
-single-threaded); the targets (SABeR-VAE scoring flat in train size, at least 5x cheaper than
+Times are wall clock on this machine with ``--threads`` torch threads; the targets (SABeR-VAE scoring flat in train size, at least 5x cheaper than
 STGAE-KDE's at 16x) are reported, not asserted.
 """
 from __future__ import annotations
@@ -36,7 +34,6 @@ import os
 import time
 from dataclasses import dataclass
 
-import numpy as np
 import torch
 
 from saber_sim.data.generator import generate_tables
@@ -57,6 +54,7 @@ class Row:
     episodes: int
     windows: int
     codes: int  #: STGAE-KDE train codes
+    distinct: int  #: distinct train codes, the points the KDE sums over
     kde_fit: float  #: [s]
     kde_score: float  #: STGAE-KDE [s per 1000 windows]
     saber_score: float  #: SABeR-VAE [s per 1000 windows]
@@ -67,16 +65,11 @@ class Row:
         return self.kde_score / self.saber_score
 
 
-def kde_scoring_seconds(det: STGAEKDE, frames: FrameTensors, n_codes: int, seed: int) -> float:
-    """STGAE-KDE's offline scoring per 1000 windows [s]: codes of all windows, KDE on a sample scaled to all."""
+def kde_scoring_seconds(det: STGAEKDE, frames: FrameTensors) -> float:
+    """STGAE-KDE's offline scoring per 1000 windows [s]: the codes of all windows and their density."""
     start = time.perf_counter()
-    codes = det.latent_codes(frames)
-    network = time.perf_counter() - start
-    sample = codes[np.random.default_rng(seed).choice(len(codes), min(n_codes, len(codes)), replace=False)]
-    start = time.perf_counter()
-    det.score_codes(sample)
-    kde = (time.perf_counter() - start) * len(codes) / len(sample)
-    return (network + kde) / len(window_starts(frames, det.window)) * 1000.0
+    det.score_codes(det.latent_codes(frames))
+    return (time.perf_counter() - start) / len(window_starts(frames, det.window)) * 1000.0
 
 
 def scoring_seconds(det: TorchDetector, frames: FrameTensors, repeats: int) -> float:
@@ -97,25 +90,24 @@ def train_briefly(det: TorchDetector, train: FrameTensors) -> float:
     return (ends[-1] - start) / len(ends)
 
 
-def measure(size: int, episodes: int, train: FrameTensors, score: FrameTensors, kde_codes: int,
-            epochs: int, seed: int) -> Row:
+def measure(size: int, episodes: int, train: FrameTensors, score: FrameTensors, epochs: int, seed: int) -> Row:
     """Both detectors' costs at one train size."""
     settings = {"epochs": epochs, "patience": None, "seed": seed, "progress": False}
     kde = STGAEKDE(train=settings)
     train_briefly(kde, train)
     saber = SaberVAE(train=settings)
     saber_epoch = train_briefly(saber, train)
-    return Row(size, episodes, len(window_starts(train)), kde.n_train_codes, kde.kde_fit_seconds_,
-               kde_scoring_seconds(kde, score, kde_codes, seed), scoring_seconds(saber, score, repeats=5), saber_epoch)
+    return Row(size, episodes, len(window_starts(train)), kde.n_train_codes, len(kde.kde_.points_), kde.kde_fit_seconds_,
+               kde_scoring_seconds(kde, score), scoring_seconds(saber, score, repeats=5), saber_epoch)
 
 
 def print_table(rows: list[Row]) -> None:
-    head = ("size", "train eps", "train windows", "KDE codes", "KDE fit [s]", "STGAE-KDE score [s/1k win]",
+    head = ("size", "train eps", "train windows", "KDE codes", "distinct", "KDE fit [s]", "STGAE-KDE score [s/1k win]",
             "SABeR-VAE score [s/1k win]", "ratio KDE/SABeR", "SABeR-VAE train [s/epoch]")
     print("| " + " | ".join(head) + " |")
     print("|" + "|".join("---:" for _ in head) + "|")
     for r in rows:
-        cells = (f"{r.size}x", r.episodes, r.windows, r.codes, f"{r.kde_fit:.2f}", f"{r.kde_score:.2f}",
+        cells = (f"{r.size}x", r.episodes, r.windows, r.codes, r.distinct, f"{r.kde_fit:.2f}", f"{r.kde_score:.2f}",
                  f"{r.saber_score:.3f}", f"{r.ratio:.0f}", f"{r.saber_epoch:.1f}")
         print("| " + " | ".join(map(str, cells)) + " |")
 
@@ -126,7 +118,6 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="10 train episodes per size unit instead of 80, 4 scoring episodes")
     ap.add_argument("--threads", type=int, choices=(1, 2), default=1, help="torch CPU threads")
     ap.add_argument("--epochs", type=int, default=1, help="training epochs per detector and size")
-    ap.add_argument("--kde-codes", type=int, default=600, help="scoring codes the STGAE-KDE density is timed on")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -140,14 +131,13 @@ def main() -> None:
     print(f"generated {preset.train_episodes} train + {n_score} scoring episodes in {time.perf_counter() - start:.0f} s")
     score = frame_tensors(tables["val"], preset.dt)
     print(f"machine: {os.cpu_count()} CPU cores, torch {torch.__version__} with {torch.get_num_threads()} thread(s); "
-          f"{args.epochs} training epoch(s) per detector; scoring set {len(window_starts(score))} windows "
-          f"(STGAE-KDE's density timed on {args.kde_codes} of their codes)")
+          f"{args.epochs} training epoch(s) per detector; scoring set {len(window_starts(score))} windows")
     torch.optim.SGD([torch.zeros(1, requires_grad=True)], lr=0.1)  # torch's one-off optimiser imports, untimed
 
     rows = []
     for k in sorted(args.sizes):
         train = frame_tensors(tables["train"][tables["train"]["episode_id"] < unit * k], preset.dt)
-        rows.append(measure(k, unit * k, train, score, args.kde_codes, args.epochs, args.seed))
+        rows.append(measure(k, unit * k, train, score, args.epochs, args.seed))
         print(f"  {k}x done", flush=True)
     print_table(rows)
 

@@ -6,11 +6,12 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 import pytest
 
-from saber_sim.models import load_checkpoint
-from saber_sim.training import check_compatible, train_run
+from saber_sim.models import available, load_checkpoint, load_detector
+from saber_sim.training import check_compatible, load_splits, train_run
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -42,6 +43,14 @@ def test_existing_run_is_refused_and_resume_of_a_finished_run_is_a_no_op(trained
     before = (trained / "checkpoint.pt").read_bytes()
     train_run("saber-vae", tiny_dataset, trained, resume=True, progress=False)
     assert (trained / "checkpoint.pt").read_bytes() == before
+
+
+@pytest.mark.parametrize("model", [m for m in available() if m != "cvm"])
+def test_every_trained_model_trains_resumably_and_its_checkpoint_scores(model, tiny_dataset, tmp_path):
+    path = train_run(model, tiny_dataset, tmp_path / model, epochs=1, progress=False)
+    det = load_detector(path)
+    scores = det.decision_function(load_splits(tiny_dataset, ("test",))["test"])
+    assert load_checkpoint(path)["complete"] and np.isfinite(scores).any()
 
 
 def test_evaluate_trains_scores_and_writes_tables_scores_and_plots(trained, tiny_dataset, tmp_path):

@@ -388,13 +388,15 @@ class STGAEKDE(_STGAEBase):
         return out
 
     def state(self) -> dict[str, Any]:
-        if self.train_codes_ is None:
-            raise RuntimeError(f"{self.name}: nothing to save before fit()")
-        return {**super().state(), "train_codes": self.train_codes_}
+        """The network's weights, plus the train codes once the KDE is fitted (not yet in a
+        checkpoint written between training epochs)."""
+        codes = {} if self.train_codes_ is None else {"train_codes": self.train_codes_}
+        return {**super().state(), **codes}
 
     def load_state(self, state: dict[str, Any]) -> None:
         super().load_state(state)
-        self.fit_kde(state["train_codes"])
+        if "train_codes" in state:
+            self.fit_kde(state["train_codes"])
 
 
 def _present_codes(module: STGAENet, x: WindowTensors) -> tuple[Tensor, Tensor]:
