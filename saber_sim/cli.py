@@ -161,7 +161,7 @@ def _add_stress(sub) -> None:
                    help="behaviour class, e.g. policies.extra_anomalies:SuddenBraking (the current folder is searched)")
     p.add_argument("--episodes", type=int, default=50, help="anomaly episodes (default: 50)")
     p.add_argument("--normal-episodes", type=int,
-                   help="normal episodes (default: the training preset's test-split share, maad-v1: 25 per 55)")
+                   help="normal episodes (default: the training preset's test-split share, maad-v2: 25 per 55)")
     p.add_argument("--seed", type=int, default=0, help="episode seed (streams apart from any dataset's)")
     p.add_argument("--intensity", type=float, nargs=2, metavar=("LOW", "HIGH"),
                    help="intensity range in [0, 1] (default: the training preset's)")

@@ -1,8 +1,10 @@
 """Lane nodes ``l_t`` from a highway-env lane graph (the paper's Fig. 2, 5 m blocks).
 
-For a vehicle at longitudinal coordinate ``s`` on the lane it occupies and block length
-``b``, the *front* node is ``lane.position((floor(s / b) + 1) * b, 0)``: the centre of the next
-block in that lane's own direction of travel. The *left* and *right* nodes are the same
+Each lane is cut into blocks ``[k b, (k + 1) b)`` of length ``b`` along its own direction of
+travel. For a vehicle at longitudinal coordinate ``s`` on the lane it occupies, the *front*
+node is the centre of the next block, ``lane.position((floor(s / b) + 1.5) * b, 0)``: always
+``b/2`` to ``3b/2`` ahead in the lane's direction (2.5-7.5 m at 5 m blocks), never at the
+vehicle itself, so the lane direction is readable from ``L_t`` at every step. The *left* and *right* nodes are the same
 longitudinal position on the adjacent lanes of the same directed edge, left and right of
 that lane's direction (lane ids grow to the driver's right in highway-env); they are
 masked where no such lane exists, so a node is never across the divider. Masked nodes are
@@ -85,7 +87,7 @@ class LaneGraph:
         rows = self.occupied(p)
         s_all, _ = self.local(p)
         m = np.arange(len(p))
-        s_front = (np.floor(s_all[m, rows] / self.block) + 1) * self.block
+        s_front = (np.floor(s_all[m, rows] / self.block) + 1.5) * self.block
         front = self._point(rows, s_front)
         left, left_ok = self._beside(self._left[rows], front)
         right, right_ok = self._beside(self._right[rows], front)

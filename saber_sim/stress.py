@@ -140,7 +140,7 @@ def default_normal_episodes(preset: Preset, episodes: int) -> int:
     """Normal episodes to mix with ``episodes`` anomaly ones: the training preset's test share.
 
     The preset's test split has ``test_normal_episodes`` per ``test_per_class * len(behaviours)``
-    anomaly episodes (maad-v1: 25 per 55); the stress set keeps that ratio (rounded, at
+    anomaly episodes (maad-v2: 25 per 55); the stress set keeps that ratio (rounded, at
     least 1), so its frame balance and AUPRs compare with the test split's. A preset
     without anomaly test episodes gives ``episodes``.
     """

@@ -34,7 +34,7 @@ def test_same_seed_is_byte_identical_and_workers_match_serial(tmp_path):
 def test_tiny_dataset_schema_splits_and_meta(tiny_dataset):
     tables = read_dataset(tiny_dataset)
     meta = json.loads((tiny_dataset / "meta.json").read_text())
-    assert meta["preset"] == "tiny-v1" and meta["seed"] == 0 and "timestamp" not in json.dumps(meta)
+    assert meta["preset"] == "tiny-v2" and meta["seed"] == 0 and "timestamp" not in json.dumps(meta)
     assert set(meta["files"]) == {"train.parquet", "val.parquet", "test.parquet"}
     for split, df in tables.items():
         assert list(df.columns)[: len(COLUMNS)] == list(COLUMNS)

@@ -132,7 +132,7 @@ def test_load_maad_frame_defaults(tmp_path):
     assert west["label"].tolist() == [0, 0, 1, 1] and df["on_road"].all()
     # the front node is the next 5 m block centre in the lane's own direction (westbound: decreasing x)
     length = MAAD_GEOMETRY.length
-    np.testing.assert_allclose(west["front_x"], length - 5 * (np.floor((length - west["x"]) / 5) + 1))
+    np.testing.assert_allclose(west["front_x"], length - 5 * (np.floor((length - west["x"]) / 5) + 1.5))
 
 
 def test_header_line_and_gaps_are_accepted(tmp_path):

@@ -1,6 +1,11 @@
-"""Versioned dataset presets. A published preset is frozen: changing one means a new version.
+"""Versioned dataset presets. A published preset is frozen: changing one, or changing what the
+generator writes for it, means a new version.
 
-``maad-v1`` matches MAAD's scale: 80 normal train scenes (16 more for validation), two
+Version 2 (all presets): lane nodes at the centre of the next 5 m block (:mod:`saber_sim.lanes`);
+version 1 put them at the block's start boundary, so the front node came arbitrarily close to
+the vehicle once per block and ``L_t`` then hid the lane's direction. Scenes are unchanged.
+
+``maad-v2`` matches MAAD's scale: 80 normal train scenes (16 more for validation), two
 interacting vehicles, 25-127 steps at 5 Hz; its test split has 5 episodes per anomaly class
 and 25 normal ones (80 scenes, MAAD has 66), so that normal frames make up about as large a
 share as in MAAD's test split (~85 %).
@@ -85,13 +90,13 @@ class Preset:
 PRESETS: dict[str, Preset] = {
     p.id: p
     for p in (
-        Preset("maad", 1, train_episodes=80, val_episodes=16, test_normal_episodes=25, test_per_class=5,
+        Preset("maad", 2, train_episodes=80, val_episodes=16, test_normal_episodes=25, test_per_class=5,
                duration_scale=0.75),
-        Preset("tiny", 1, train_episodes=6, val_episodes=3, test_normal_episodes=2, test_per_class=1,
+        Preset("tiny", 2, train_episodes=6, val_episodes=3, test_normal_episodes=2, test_per_class=1,
                episode_duration=(5.0, 16.0), onset=(2.0, 3.0), tail=(0.4, 1.0), duration_scale=0.5),
-        Preset("traffic", 1, train_episodes=40, val_episodes=8, test_normal_episodes=11, test_per_class=3,
+        Preset("traffic", 2, train_episodes=40, val_episodes=8, test_normal_episodes=11, test_per_class=3,
                background_vehicles=28, road=RoadGeometry(length=1600.0), background_range=600.0),
-        Preset("maad4x", 1, train_episodes=320, val_episodes=64, test_normal_episodes=100, test_per_class=20),
+        Preset("maad4x", 2, train_episodes=320, val_episodes=64, test_normal_episodes=100, test_per_class=20),
     )
 }
 #: unversioned names resolve to the latest version
@@ -99,7 +104,7 @@ LATEST = {p.name: p.id for p in sorted(PRESETS.values(), key=lambda p: p.version
 
 
 def get_preset(name: str) -> Preset:
-    """A preset by id (``maad-v1``) or name (``maad``, the latest version)."""
+    """A preset by id (``maad-v2``) or name (``maad``, the latest version)."""
     key = LATEST.get(name, name)
     if key not in PRESETS:
         raise ValueError(f"unknown preset {name!r}; choose from {sorted(PRESETS)} (or {sorted(LATEST)})")
