@@ -4,7 +4,10 @@
                                  [--models saber-vae,saber-ae,stgae-kde,cvm] [--seeds 5]
 
 Trains (or resumes / reuses) every run with ``evaluate.py --models ... --seeds K`` and then
-prints each target with its measured value. Every run is reported; none is re-run or dropped.
+prints each run's training length (epochs run, best validation epoch, whether early stopping
+ended it) and each target with its measured value. Every run is reported; none is re-run or
+dropped. ``--epochs`` caps every model's epochs; a run already complete in ``OUT/runs`` is
+reused as it is (for instance STGAE-KDE trained for its published 250 epochs with ``train.py``).
 Targets: SABeR-VAE and SABeR-AE wrong-way AUROC >= 0.97; SABeR-VAE overall AUROC and
 AUPR-Abnormal mean - std above CVM's and STGAE-KDE's (mean); SABeR-VAE AUROC std <= 1.5 points.
 """
@@ -17,6 +20,7 @@ from pathlib import Path
 import pandas as pd
 
 from saber_sim.cli import main as cli
+from saber_sim.models import load_checkpoint
 
 
 def check(report: dict) -> list[tuple[str, str, bool]]:
@@ -43,6 +47,20 @@ def check(report: dict) -> list[tuple[str, str, bool]]:
     return rows
 
 
+def training_lengths(runs: Path) -> list[tuple[str, int, int | None, bool]]:
+    """(run, epochs run, best validation epoch counted from 1, stopped early) per trained run in ``runs``."""
+    rows = []
+    for path in sorted(runs.glob("*/checkpoint.pt")):
+        ckpt = load_checkpoint(path)
+        history = ckpt.get("history")
+        if not history:  # untrained baseline
+            continue
+        val = [v for _, v in history]
+        best = None if None in val else 1 + min(range(len(val)), key=val.__getitem__)
+        rows.append((path.parent.name, len(history), best, len(history) < ckpt["config"]["train"]["epochs"]))
+    return rows
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", default="data/maad")
@@ -56,6 +74,9 @@ def main() -> None:
     if code:
         raise SystemExit(code)
     report = json.loads((Path(args.out) / "metrics.json").read_text())
+    print("\n| run | epochs run | best val epoch | early stop |\n|---|---|---|---|")
+    for run, epochs, best, early in training_lengths(Path(args.out) / "runs"):
+        print(f"| {run} | {epochs} | {best} | {'yes' if early else 'no'} |")
     print("\n| target | measured | met |\n|---|---|---|")
     for target, measured, met in check(report):
         print(f"| {target} | {measured} | {'yes' if met else 'NO'} |")
