@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 from pathlib import Path
 
 import pandas as pd
@@ -47,17 +48,21 @@ def check(report: dict) -> list[tuple[str, str, bool]]:
     return rows
 
 
-def training_lengths(runs: Path) -> list[tuple[str, int, int | None, bool]]:
-    """(run, epochs run, best validation epoch counted from 1, stopped early) per trained run in ``runs``."""
+def training_lengths(runs: Path) -> list[tuple[str, int, int, str]]:
+    """(run, epochs run, best validation epoch counted from 1, how it ended) per trained run in ``runs``."""
     rows = []
     for path in sorted(runs.glob("*/checkpoint.pt")):
         ckpt = load_checkpoint(path)
         history = ckpt.get("history")
         if not history:  # untrained baseline
             continue
-        val = [v for _, v in history]
-        best = None if None in val else 1 + min(range(len(val)), key=val.__getitem__)
-        rows.append((path.parent.name, len(history), best, len(history) < ckpt["config"]["train"]["epochs"]))
+        val = [math.inf if v is None else v for _, v in history]
+        best = 1 + min(range(len(val)), key=val.__getitem__)
+        if history[-1][0] is None:  # a non-finite train loss, saved as None
+            ended = f"diverged in epoch {len(history)}"
+        else:
+            ended = "early stop" if len(history) < ckpt["config"]["train"]["epochs"] else "all epochs"
+        rows.append((path.parent.name, len(history), best, ended))
     return rows
 
 
@@ -74,9 +79,9 @@ def main() -> None:
     if code:
         raise SystemExit(code)
     report = json.loads((Path(args.out) / "metrics.json").read_text())
-    print("\n| run | epochs run | best val epoch | early stop |\n|---|---|---|---|")
-    for run, epochs, best, early in training_lengths(Path(args.out) / "runs"):
-        print(f"| {run} | {epochs} | {best} | {'yes' if early else 'no'} |")
+    print("\n| run | epochs run | best val epoch | ended |\n|---|---|---|---|")
+    for run, epochs, best, ended in training_lengths(Path(args.out) / "runs"):
+        print(f"| {run} | {epochs} | {best} | {ended} |")
     print("\n| target | measured | met |\n|---|---|---|")
     for target, measured, met in check(report):
         print(f"| {target} | {measured} | {'yes' if met else 'NO'} |")

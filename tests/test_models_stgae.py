@@ -1,6 +1,8 @@
 """STGAE / STGAE-KDE: adjacency, loss, shapes, a training step, optimiser and schedule, KDE scoring, persistence."""
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pandas as pd
 import pytest
@@ -243,6 +245,23 @@ def test_validation_loss_of_the_kept_weights_is_the_best_recorded(train_frames):
     det = STGAE(train={**TINY, "epochs": 4}).fit(train_frames, val)
     best = min(v for _, v in det.history)
     assert det.validation_loss(val) == pytest.approx(best, rel=1e-6, abs=1e-6)
+
+
+def test_a_diverging_run_stops_and_keeps_its_best_weights(train_frames):
+    val = _frames(n_episodes=2, seed=1)
+    det = STGAE(train={**TINY, "epochs": 6, "patience": None})
+    finite_loss = det.loss
+
+    def diverging_loss(module, x):  # the optimiser blows up in the third epoch
+        loss = finite_loss(module, x)
+        return loss * math.nan if module.training and len(det.history) == 2 else loss
+
+    det.loss = diverging_loss
+    with pytest.warns(RuntimeWarning, match="non-finite training loss in epoch 3"):
+        det.fit(train_frames, val)
+    assert len(det.history) == 3 and math.isnan(det.history[-1][0]) and det.history[-1][1] is None
+    assert det.validation_loss(val) == pytest.approx(min(v for _, v in det.history[:2]), rel=1e-6, abs=1e-6)
+    assert np.isfinite(det.threshold_)
 
 
 def test_loss_caps_each_entry_like_maads_density_clamp(train_frames):

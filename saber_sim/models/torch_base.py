@@ -187,7 +187,9 @@ class TorchDetector(Detector):
     ) -> None:
         """Train, keeping the weights of the lowest validation loss (train loss without ``val``).
 
-        ``resume`` is a :meth:`training_state` dict; ``on_epoch_end`` runs after every epoch.
+        ``resume`` is a :meth:`training_state` dict; ``on_epoch_end`` runs after every epoch. A
+        non-finite training loss (a diverging optimiser) ends training like early stopping, with
+        a warning and a last ``history`` entry ``[nan, None]``.
         """
         cfg = self.train_config
         starts = window_starts(train, self.window)
@@ -206,6 +208,11 @@ class TorchDetector(Detector):
         bar = tqdm(range(prog.epoch, last), initial=prog.epoch, total=cfg.epochs, desc=self.name, disable=not cfg.progress)
         for epoch in bar:
             train_loss = self._train_epoch(train, starts, opt, shuffle)
+            if not math.isfinite(train_loss):
+                self.history.append([train_loss, None])
+                warnings.warn(f"{self.name}: non-finite training loss in epoch {epoch + 1}; training stops there "
+                              f"and keeps the weights of the best epoch so far", RuntimeWarning, stacklevel=2)
+                break
             if prog.scheduler is not None:
                 prog.scheduler.step()
             val_loss = self.validation_loss(val) if val is not None else None
@@ -248,7 +255,7 @@ class TorchDetector(Detector):
             s = starts[order[i : i + self.train_config.batch_size]]
             loss = self.loss(self.module, to_tensors(gather(frames, s, self.window, self.radius), self.device))
             if not torch.isfinite(loss):
-                raise FloatingPointError(f"{self.name}: non-finite training loss {loss.item()}")
+                return math.nan  # diverged: _fit stops here and keeps the best weights
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
