@@ -347,7 +347,7 @@ class STGAEKDE(_STGAEBase):
 
     @property
     def n_train_codes(self) -> int:
-        """Codes in the KDE: (step, agent) pairs of the training windows; scoring cost grows with it."""
+        """Codes in the KDE: (step, agent) pairs of the training windows (it sums over the distinct ones)."""
         return 0 if self.train_codes_ is None else len(self.train_codes_)
 
     def _fit(self, train: FrameTensors, val: FrameTensors | None, **loop: Any) -> None:
