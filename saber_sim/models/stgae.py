@@ -20,8 +20,9 @@ observed displacement (capped at ``MAX_NLL`` per entry, as MAAD's loss), average
   negative log density.
 
 Where the code departs from MAAD's: the KDE is evaluated exactly (:class:`GaussianKDE`), not
-by scikit-learn's tree bounds, which are inexact far from the data; the time-as-channels reshape is a ``permute`` (MAAD used
-``.view``, which scrambles axes, in the network and for the KDE codes); windows are batched
+by scikit-learn's tree bounds, which are inexact far from the data; the time-as-channels
+reshape is a ``permute`` (MAAD used ``.view``, which scrambles axes, in the network and for the
+KDE codes); windows are batched
 (128 per forward, BatchNorm over the batch; MAAD ran one window at a time and accumulated 128
 losses); agent slots are padded, so absent agents are zeroed after the ST-GCN layer (the
 decoder's 3x3 convs mix neighbouring agent slots) and masked out of the loss and the codes;
@@ -204,8 +205,8 @@ class GaussianKDE:
 
     The same estimator as scikit-learn's ``KernelDensity(kernel="gaussian")``, which MAAD used,
     but without its tree bounds: those misestimate the log density of points far from the
-    data (scikit-learn issues #7492 and #27186; measured here up to tens of nats off on
-    STGAE codes), which is exactly where an anomaly score lives. Identical points are held
+    data (scikit-learn issues #7492 and #27186; measured here up to 59 nats off on STGAE
+    codes), which is exactly where an anomaly score lives. Identical points are held
     once with their count as weight, which leaves the density unchanged.
     """
 
