@@ -1,4 +1,4 @@
-"""Shared fixtures: one tiny generated dataset per test session."""
+"""Shared fixtures: one torch thread, one tiny generated dataset per test session, an interrupted fit."""
 from __future__ import annotations
 
 import pytest
@@ -24,3 +24,21 @@ def tiny_dataset(tmp_path_factory):
     out = tmp_path_factory.mktemp("data") / "tiny"
     generate(get_preset("tiny"), seed=0, out=out, progress=False)
     return out
+
+
+@pytest.fixture
+def interrupted_fit():
+    """``run(det, train, val, path, after_epoch)``: fit ``det``, saving its training state to
+    ``path`` after every epoch, and interrupt it (KeyboardInterrupt) after epoch ``after_epoch``
+    (counted from 0), as a crash would."""
+
+    def run(det, train, val, path, after_epoch: int) -> None:
+        def save_then_crash(epoch, train_loss, val_loss):
+            det.save(path, training=det.training_state())
+            if epoch == after_epoch:
+                raise KeyboardInterrupt
+
+        with pytest.raises(KeyboardInterrupt):
+            det.fit(train, val, on_epoch_end=save_then_crash)
+
+    return run

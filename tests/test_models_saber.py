@@ -203,20 +203,12 @@ def test_same_seed_same_weights():
     assert any(not torch.equal(v, _weights(c)[k]) for k, v in _weights(a).items())
 
 
-def test_resume_matches_uninterrupted_training(tmp_path):
+def test_resume_matches_uninterrupted_training(tmp_path, interrupted_fit):
     train, val = _frames(seed=0), _frames(n_episodes=2, seed=1)
     whole = _tiny("saber-vae", epochs=3).fit(train, val)
 
     path = tmp_path / "run.pt"
-    first = _tiny("saber-vae", epochs=3)
-
-    def save_then_crash(epoch, train_loss, val_loss):
-        first.save(path, training=first.training_state())
-        if epoch == 1:
-            raise KeyboardInterrupt
-
-    with pytest.raises(KeyboardInterrupt):
-        first.fit(train, val, on_epoch_end=save_then_crash)
+    interrupted_fit(_tiny("saber-vae", epochs=3), train, val, path, after_epoch=1)
     resumed = load_detector(path).fit(train, val, resume=load_checkpoint(path)["training"])
     assert resumed.history == whole.history
     for k, v in _weights(whole).items():

@@ -215,7 +215,7 @@ def test_lr_decays_by_gamma_every_lr_step_epochs(train_frames):
     np.testing.assert_allclose(_next_lrs(det, train_frames), [lr, lr * 0.2, lr * 0.2, lr * 0.04, lr * 0.04], rtol=1e-12)
 
 
-def test_resume_restores_the_schedule_and_matches_uninterrupted_training(train_frames, tmp_path):
+def test_resume_restores_the_schedule_and_matches_uninterrupted_training(train_frames, tmp_path, interrupted_fit):
     # lr_step 2, crash after epoch 0: a fresh scheduler would decay one epoch late
     train = {**TINY, "lr_step": 2, "lr_gamma": 0.2}
     val = _frames(n_episodes=2, seed=1)
@@ -223,15 +223,7 @@ def test_resume_restores_the_schedule_and_matches_uninterrupted_training(train_f
     whole_lrs = _next_lrs(whole, train_frames, val=val)
 
     path = tmp_path / "run.pt"
-    first = STGAE(train=train)
-
-    def save_then_crash(epoch, train_loss, val_loss):
-        first.save(path, training=first.training_state())
-        if epoch == 0:
-            raise KeyboardInterrupt
-
-    with pytest.raises(KeyboardInterrupt):
-        first.fit(train_frames, val, on_epoch_end=save_then_crash)
+    interrupted_fit(STGAE(train=train), train_frames, val, path, after_epoch=0)
     resumed = load_detector(path)
     lrs = _next_lrs(resumed, train_frames, val=val, resume=load_checkpoint(path)["training"])
     assert lrs == whole_lrs[1:] and resumed.history == whole.history
