@@ -1,5 +1,6 @@
 """Evaluate runs: ``python evaluate.py --data DIR --runs runs/* --out OUT``, or stress-test one on a new
 anomaly type: ``python evaluate.py stress --checkpoint runs/X --anomaly pkg.mod:Class`` (see ``--help``)."""
+
 from __future__ import annotations
 
 import sys

@@ -1,4 +1,5 @@
 """Train a detector: ``python train.py --model saber-vae --data DIR --seed 0 --epochs N --out runs/NAME``."""
+
 from __future__ import annotations
 
 import sys

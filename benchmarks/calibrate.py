@@ -9,6 +9,7 @@ seeds) and the abnormal share of frames. Normal traffic is not swept: it is fixe
 driver population (policies.driver.DriverDistribution). Targets (issue 2): overall AUROC
 in [0.75, 0.92], wrong-way below 0.80, as CVM on MAAD (83.1 and 63.2).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -35,11 +36,13 @@ def cvm_metrics(preset, seed: int) -> dict:
     result = run_metrics(labels, frames.assign(model="cvm", seed=seed))
     per_class = result["class"].set_index("group")["auroc"]
     counted = labels[labels["label"] != 2]
-    return {"auroc": float(result["overall"]["auroc"].iloc[0]),
-            "aupr_abnormal": float(result["overall"]["aupr_abnormal"].iloc[0]),
-            "wrong_way": float(per_class.get("wrong_way", np.nan)),
-            "abnormal_share": float((counted["label"] == 1).mean()),
-            **{f"class:{k}": float(v) for k, v in per_class.items()}}
+    return {
+        "auroc": float(result["overall"]["auroc"].iloc[0]),
+        "aupr_abnormal": float(result["overall"]["aupr_abnormal"].iloc[0]),
+        "wrong_way": float(per_class.get("wrong_way", np.nan)),
+        "abnormal_share": float((counted["label"] == 1).mean()),
+        **{f"class:{k}": float(v) for k, v in per_class.items()},
+    }
 
 
 def main() -> None:
@@ -49,20 +52,33 @@ def main() -> None:
     ap.add_argument("--frozen-only", action="store_true", help="only the preset as published (its CVM table)")
     args = ap.parse_args()
     base = get_preset(args.preset)
-    grid = [(base.intensity, base.duration_scale)] if args.frozen_only else list(itertools.product(INTENSITIES, DURATION_SCALES))
+    grid = (
+        [(base.intensity, base.duration_scale)]
+        if args.frozen_only
+        else list(itertools.product(INTENSITIES, DURATION_SCALES))
+    )
     rows = []
     for intensity, duration in grid:
         preset = customise(base, intensity=intensity, duration_scale=duration)
         per_seed = pd.DataFrame([cvm_metrics(preset, s) for s in args.seeds])
         frozen = intensity == base.intensity and duration == base.duration_scale
-        rows.append({"intensity": intensity, "duration_scale": duration, "frozen": frozen,
-                     **{f"{k}_mean": per_seed[k].mean() for k in per_seed},
-                     **{f"{k}_std": per_seed[k].std(ddof=1) for k in per_seed}})
+        rows.append(
+            {
+                "intensity": intensity,
+                "duration_scale": duration,
+                "frozen": frozen,
+                **{f"{k}_mean": per_seed[k].mean() for k in per_seed},
+                **{f"{k}_std": per_seed[k].std(ddof=1) for k in per_seed},
+            }
+        )
         r = rows[-1]
-        print(f"intensity {intensity}, duration x{duration}{' (preset)' if frozen else ''}: "
-              f"CVM AUROC {r['auroc_mean']:.3f} ± {r['auroc_std']:.3f}, wrong-way {r['wrong_way_mean']:.3f} ± "
-              f"{r['wrong_way_std']:.3f}, AUPR-Abn {r['aupr_abnormal_mean']:.3f}, abnormal share "
-              f"{r['abnormal_share_mean']:.3f}", flush=True)
+        print(
+            f"intensity {intensity}, duration x{duration}{' (preset)' if frozen else ''}: "
+            f"CVM AUROC {r['auroc_mean']:.3f} ± {r['auroc_std']:.3f}, wrong-way {r['wrong_way_mean']:.3f} ± "
+            f"{r['wrong_way_std']:.3f}, AUPR-Abn {r['aupr_abnormal_mean']:.3f}, abnormal share "
+            f"{r['abnormal_share_mean']:.3f}",
+            flush=True,
+        )
     table = pd.DataFrame(rows)
     frozen = table[table["frozen"]]
     if len(frozen):
@@ -70,7 +86,9 @@ def main() -> None:
         print("\nCVM on the preset's test split, mean ± std over data seeds", args.seeds)
         print("| class | AUROC |\n|---|---|")
         print(f"| overall | {100 * r['auroc_mean']:.1f} ± {100 * r['auroc_std']:.1f} |")
-        for c in [c[len('class:'):-len('_mean')] for c in table.columns if c.startswith("class:") and c.endswith("_mean")]:
+        for c in [
+            c[len("class:") : -len("_mean")] for c in table.columns if c.startswith("class:") and c.endswith("_mean")
+        ]:
             print(f"| {c} | {100 * r[f'class:{c}_mean']:.1f} ± {100 * r[f'class:{c}_std']:.1f} |")
 
 

@@ -24,9 +24,10 @@ Reported per size:
 - SABeR-VAE: offline scoring time (``score_vehicles``) per 1000 windows on the whole scoring
   set (best of 5) and training time per epoch.
 
-Times are wall clock on this machine with ``--threads`` torch threads; the targets (SABeR-VAE scoring flat in train size, at least 5x cheaper than
-STGAE-KDE's at 16x) are reported, not asserted.
+Times are wall clock on this machine with ``--threads`` torch threads; the targets (SABeR-VAE scoring
+flat in train size, at least 5x cheaper than STGAE-KDE's at 16x) are reported, not asserted.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -97,25 +98,56 @@ def measure(size: int, episodes: int, train: FrameTensors, score: FrameTensors, 
     train_briefly(kde, train)
     saber = SaberVAE(train=settings)
     saber_epoch = train_briefly(saber, train)
-    return Row(size, episodes, len(window_starts(train)), kde.n_train_codes, len(kde.kde_.points_), kde.kde_fit_seconds_,
-               kde_scoring_seconds(kde, score), scoring_seconds(saber, score, repeats=5), saber_epoch)
+    return Row(
+        size,
+        episodes,
+        len(window_starts(train)),
+        kde.n_train_codes,
+        len(kde.kde_.points_),
+        kde.kde_fit_seconds_,
+        kde_scoring_seconds(kde, score),
+        scoring_seconds(saber, score, repeats=5),
+        saber_epoch,
+    )
 
 
 def print_table(rows: list[Row]) -> None:
-    head = ("size", "train eps", "train windows", "KDE codes", "distinct", "KDE fit [s]", "STGAE-KDE score [s/1k win]",
-            "SABeR-VAE score [s/1k win]", "ratio KDE/SABeR", "SABeR-VAE train [s/epoch]")
+    head = (
+        "size",
+        "train eps",
+        "train windows",
+        "KDE codes",
+        "distinct",
+        "KDE fit [s]",
+        "STGAE-KDE score [s/1k win]",
+        "SABeR-VAE score [s/1k win]",
+        "ratio KDE/SABeR",
+        "SABeR-VAE train [s/epoch]",
+    )
     print("| " + " | ".join(head) + " |")
     print("|" + "|".join("---:" for _ in head) + "|")
     for r in rows:
-        cells = (f"{r.size}x", r.episodes, r.windows, r.codes, r.distinct, f"{r.kde_fit:.2f}", f"{r.kde_score:.2f}",
-                 f"{r.saber_score:.3f}", f"{r.ratio:.0f}", f"{r.saber_epoch:.1f}")
+        cells = (
+            f"{r.size}x",
+            r.episodes,
+            r.windows,
+            r.codes,
+            r.distinct,
+            f"{r.kde_fit:.2f}",
+            f"{r.kde_score:.2f}",
+            f"{r.saber_score:.3f}",
+            f"{r.ratio:.0f}",
+            f"{r.saber_epoch:.1f}",
+        )
         print("| " + " | ".join(map(str, cells)) + " |")
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--sizes", type=int, nargs="+", default=[1, 4, 16], help="multiples of the base train size")
-    ap.add_argument("--quick", action="store_true", help="10 train episodes per size unit instead of 80, 4 scoring episodes")
+    ap.add_argument(
+        "--quick", action="store_true", help="10 train episodes per size unit instead of 80, 4 scoring episodes"
+    )
     ap.add_argument("--threads", type=int, choices=(1, 2), default=1, help="torch CPU threads")
     ap.add_argument("--epochs", type=int, default=1, help="training epochs per detector and size")
     ap.add_argument("--seed", type=int, default=0)
@@ -124,14 +156,19 @@ def main() -> None:
 
     maad = get_preset("maad")
     unit, n_score = (10, 4) if args.quick else (maad.train_episodes, maad.val_episodes)
-    preset = customise(maad, train_episodes=unit * max(args.sizes), val_episodes=n_score,
-                       test_normal_episodes=0, test_per_class=0)
+    preset = customise(
+        maad, train_episodes=unit * max(args.sizes), val_episodes=n_score, test_normal_episodes=0, test_per_class=0
+    )
     start = time.perf_counter()
     tables = generate_tables(preset, args.seed, progress=False)
-    print(f"generated {preset.train_episodes} train + {n_score} scoring episodes in {time.perf_counter() - start:.0f} s")
+    print(
+        f"generated {preset.train_episodes} train + {n_score} scoring episodes in {time.perf_counter() - start:.0f} s"
+    )
     score = frame_tensors(tables["val"], preset.dt)
-    print(f"machine: {os.cpu_count()} CPU cores, torch {torch.__version__} with {torch.get_num_threads()} thread(s); "
-          f"{args.epochs} training epoch(s) per detector; scoring set {len(window_starts(score))} windows")
+    print(
+        f"machine: {os.cpu_count()} CPU cores, torch {torch.__version__} with {torch.get_num_threads()} thread(s); "
+        f"{args.epochs} training epoch(s) per detector; scoring set {len(window_starts(score))} windows"
+    )
     torch.optim.SGD([torch.zeros(1, requires_grad=True)], lr=0.1)  # torch's one-off optimiser imports, untimed
 
     rows = []
@@ -142,10 +179,15 @@ def main() -> None:
     print_table(rows)
 
     first, last = rows[0], rows[-1]
-    print(f"SABeR-VAE scoring {first.size}x -> {last.size}x: {first.saber_score:.3f} -> {last.saber_score:.3f} s/1k windows "
-          f"({last.saber_score / first.saber_score:.2f}x; target: flat)")
-    print(f"STGAE-KDE / SABeR-VAE scoring at {last.size}x: {last.ratio:.0f}x (target: >= {TARGET_RATIO:.0f}x, "
-          f"{'met' if last.ratio >= TARGET_RATIO else 'missed'})")
+    print(
+        f"SABeR-VAE scoring {first.size}x -> {last.size}x: "
+        f"{first.saber_score:.3f} -> {last.saber_score:.3f} s/1k windows "
+        f"({last.saber_score / first.saber_score:.2f}x; target: flat)"
+    )
+    print(
+        f"STGAE-KDE / SABeR-VAE scoring at {last.size}x: {last.ratio:.0f}x (target: >= {TARGET_RATIO:.0f}x, "
+        f"{'met' if last.ratio >= TARGET_RATIO else 'missed'})"
+    )
 
 
 if __name__ == "__main__":

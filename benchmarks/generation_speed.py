@@ -6,6 +6,7 @@ Both loops run the same scenes (same episode seeds, scene configs and env seeds)
 process, one after the other; the plain loop calls ``env.step`` with highway-env's default
 Kinematics observation, the generator skips the observation and records every vehicle.
 """
+
 from __future__ import annotations
 
 import argparse

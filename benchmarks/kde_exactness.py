@@ -9,6 +9,7 @@ them with scikit-learn's ``KernelDensity(kernel="gaussian")`` fitted on the same
 difference of the two log densities (quantiles): scikit-learn's tree bounds are inexact far
 from the training codes, where an anomaly score lives.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -35,8 +36,10 @@ def main() -> None:
     det.fit(splits["train"], splits["val"])
     train_codes = det.train_codes_.double().numpy()
     codes = det.latent_codes(splits["test"])
-    print(f"train codes {len(train_codes)} ({len(det.kde_.points_)} distinct); "
-          f"test codes {len(codes)} ({len(np.unique(codes, axis=0))} distinct)")
+    print(
+        f"train codes {len(train_codes)} ({len(det.kde_.points_)} distinct); "
+        f"test codes {len(codes)} ({len(np.unique(codes, axis=0))} distinct)"
+    )
 
     start = time.perf_counter()
     exact = det.score_codes(codes)
@@ -47,8 +50,10 @@ def main() -> None:
     start = time.perf_counter()
     sklearn_scores = -tree.score_samples(codes[sample].astype(np.float64))
     seconds = time.perf_counter() - start
-    print(f"scikit-learn KDE, {len(sample)} test codes: {seconds:.1f} s "
-          f"(scaled to every test code: {seconds * len(codes) / len(sample) / 60:.1f} min)")
+    print(
+        f"scikit-learn KDE, {len(sample)} test codes: {seconds:.1f} s "
+        f"(scaled to every test code: {seconds * len(codes) / len(sample) / 60:.1f} min)"
+    )
     diff = np.abs(sklearn_scores - exact[sample])
     q = np.quantile(diff, [0.5, 0.9, 0.99, 1.0])
     print("|log density difference| [nats] median / p90 / p99 / max: " + " / ".join(f"{v:.3g}" for v in q))

@@ -11,6 +11,7 @@ reused as it is (for instance STGAE-KDE trained for its published 250 epochs wit
 Targets: SABeR-VAE and SABeR-AE wrong-way AUROC >= 0.97; SABeR-VAE overall AUROC and
 AUPR-Abnormal mean - std above CVM's and STGAE-KDE's (mean); SABeR-VAE AUROC std <= 1.5 points.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -33,8 +34,13 @@ def check(report: dict) -> list[tuple[str, str, bool]]:
     for model in ("saber-vae", "saber-ae"):
         ww = per_class[(per_class["model"] == model) & (per_class["group"] == "wrong_way")]["auroc"]
         if len(ww):
-            rows.append((f"{model} wrong-way AUROC >= 0.97 (min over runs)", f"{ww.min():.3f} (mean {ww.mean():.3f})",
-                         bool(ww.min() >= 0.97)))
+            rows.append(
+                (
+                    f"{model} wrong-way AUROC >= 0.97 (min over runs)",
+                    f"{ww.min():.3f} (mean {ww.mean():.3f})",
+                    bool(ww.min() >= 0.97),
+                )
+            )
     if "saber-vae" in stats.index:
         vae = stats.loc["saber-vae"]
         for metric in ("auroc", "aupr_abnormal"):
@@ -42,7 +48,9 @@ def check(report: dict) -> list[tuple[str, str, bool]]:
             for other in ("cvm", "stgae-kde"):
                 if other in stats.index:
                     ref = stats.loc[other, (metric, "mean")]
-                    rows.append((f"saber-vae {metric} mean-std > {other} mean", f"{low:.3f} vs {ref:.3f}", bool(low > ref)))
+                    rows.append(
+                        (f"saber-vae {metric} mean-std > {other} mean", f"{low:.3f} vs {ref:.3f}", bool(low > ref))
+                    )
         std = 100 * vae[("auroc", "std")]
         rows.append(("saber-vae AUROC std <= 1.5 points", f"{std:.2f}", bool(std <= 1.5)))
     return rows
@@ -74,8 +82,22 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=5)
     ap.add_argument("--epochs", type=int, default=100)
     args = ap.parse_args()
-    code = cli(["evaluate", "--data", args.data, "--models", args.models, "--seeds", str(args.seeds),
-                "--epochs", str(args.epochs), "--out", args.out, "--no-progress"])
+    code = cli(
+        [
+            "evaluate",
+            "--data",
+            args.data,
+            "--models",
+            args.models,
+            "--seeds",
+            str(args.seeds),
+            "--epochs",
+            str(args.epochs),
+            "--out",
+            args.out,
+            "--no-progress",
+        ]
+    )
     if code:
         raise SystemExit(code)
     report = json.loads((Path(args.out) / "metrics.json").read_text())

@@ -5,6 +5,7 @@
 Prints the speed spread, lateral lane-keeping spread (SDLP), lane-change rate, the hardest
 braking and the time-headway distribution of followers, for comparison with naturalistic highway data.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -58,18 +59,24 @@ def main() -> None:
     sdlp = df.assign(off=off).groupby(["episode_id", "vehicle_id"])["off"].std().mean()
     th = time_headways(df)
     print(f"vehicles: {len(per_vehicle)}, vehicle-steps: {len(df)}")
-    print(f"mean speed {per_vehicle.mean():.1f} m/s, spread between drivers (std) {per_vehicle.std():.2f} m/s "
-          f"({100 * per_vehicle.std() / per_vehicle.mean():.0f} %)")
+    print(
+        f"mean speed {per_vehicle.mean():.1f} m/s, spread between drivers (std) {per_vehicle.std():.2f} m/s "
+        f"({100 * per_vehicle.std() / per_vehicle.mean():.0f} %)"
+    )
     print(f"within-driver speed std {df.groupby(['episode_id', 'vehicle_id'])['speed'].std().mean():.2f} m/s")
     print(f"lateral lane-keeping spread (SDLP, mean per-vehicle std of the lane offset): {sdlp:.2f} m")
     print(f"lane changes: {lane_change_rate(df, dt):.2f} per vehicle-minute")
     acc = df.sort_values("t").groupby(["episode_id", "vehicle_id"])["speed"].diff() / dt
-    print(f"hardest braking of any driver: {acc.min():.1f} m/s2 (p0.1 {acc.quantile(0.001):.2f}, "
-          f"p99.9 {acc.quantile(0.999):.2f} m/s2)")
+    print(
+        f"hardest braking of any driver: {acc.min():.1f} m/s2 (p0.1 {acc.quantile(0.001):.2f}, "
+        f"p99.9 {acc.quantile(0.999):.2f} m/s2)"
+    )
     if len(th):
         q = np.percentile(th, [10, 50, 90])
-        print(f"time headway of followers (<100 m): n={len(th)}, p10/median/p90 = {q[0]:.2f}/{q[1]:.2f}/{q[2]:.2f} s, "
-              f"share below 0.8 s: {100 * (th < 0.8).mean():.1f} %")
+        print(
+            f"time headway of followers (<100 m): n={len(th)}, p10/median/p90 = {q[0]:.2f}/{q[1]:.2f}/{q[2]:.2f} s, "
+            f"share below 0.8 s: {100 * (th < 0.8).mean():.1f} %"
+        )
 
 
 if __name__ == "__main__":

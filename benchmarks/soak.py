@@ -10,6 +10,7 @@ so tracks are created and dropped all the time. At the end: whether any exceptio
 and the RSS growth from the first report after warm-up to the last (exit status 1 if it
 exceeds ``--max-growth-mb``, or on an exception).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -52,10 +53,14 @@ def main() -> int:
         threshold=float("inf"),
         sensor_range=args.sensor_range or None,
     )
-    print(f"soak: {args.steps} steps, {args.detector}, {args.vehicles} vehicles, sensor range "
-          f"{args.sensor_range or 'all'} m, torch threads 1")
-    print(f"{'step':>7} {'episodes':>8} {'RSS MiB':>8} {'tracks':>6} {'buffered':>8} {'positions':>9} "
-          f"{'ids':>4} {'ms/step':>7}")
+    print(
+        f"soak: {args.steps} steps, {args.detector}, {args.vehicles} vehicles, sensor range "
+        f"{args.sensor_range or 'all'} m, torch threads 1"
+    )
+    print(
+        f"{'step':>7} {'episodes':>8} {'RSS MiB':>8} {'tracks':>6} {'buffered':>8} {'positions':>9} "
+        f"{'ids':>4} {'ms/step':>7}"
+    )
     episodes, done, error = 0, True, None
     baseline, last_report = None, 0
     start = time.perf_counter()
@@ -70,16 +75,21 @@ def main() -> int:
                 gc.collect()  # count live memory, not garbage cycles awaiting collection
                 rss, sizes = rss_mb(), env.buffer_sizes()
                 ms = 1e3 * (time.perf_counter() - start) / (step - last_report)  # resets included
-                print(f"{step:7d} {episodes:8d} {rss:8.1f} {sizes['tracks']:6d} {sizes['buffered_steps']:8d} "
-                      f"{sizes['last_positions']:9d} {sizes['ids']:4d} {ms:7.2f}", flush=True)
+                print(
+                    f"{step:7d} {episodes:8d} {rss:8.1f} {sizes['tracks']:6d} {sizes['buffered_steps']:8d} "
+                    f"{sizes['last_positions']:9d} {sizes['ids']:4d} {ms:7.2f}",
+                    flush=True,
+                )
                 baseline = rss if baseline is None else baseline
                 start, last_report = time.perf_counter(), step
     except Exception:  # noqa: BLE001  (reported, then the exit status says it failed)
         error = traceback.format_exc()
     growth = rss_mb() - baseline if baseline is not None else float("nan")
     print(f"exception: {'none' if error is None else error}")
-    print(f"RSS growth after the first report: {growth:+.1f} MiB "
-          f"({'flat' if growth <= args.max_growth_mb else 'GROWING'}, limit {args.max_growth_mb} MiB)")
+    print(
+        f"RSS growth after the first report: {growth:+.1f} MiB "
+        f"({'flat' if growth <= args.max_growth_mb else 'GROWING'}, limit {args.max_growth_mb} MiB)"
+    )
     return int(error is not None or not growth <= args.max_growth_mb)
 
 

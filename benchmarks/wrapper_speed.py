@@ -13,6 +13,7 @@ per-step features alone (``frame_tensors`` of one step's recorded rows, the part
 wrapper's own work that goes through pandas). Medians over steps; targets at 10 vehicles:
 wrapper <= +25 %, SABeR-VAE scoring <= 2 ms.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -56,8 +57,10 @@ def run(n_vehicles: int, steps: int) -> dict[str, float]:
     """Median times [ms] of one vehicle count (keys as printed by :func:`main`)."""
     config = {"background_vehicles": n_vehicles - 2, **ROAD}
     plain = gym.make(envs.ENV_ID, config=config)
-    wrapped = {"cvm": AnomalyScoreWrapper(gym.make(envs.ENV_ID, config=config), CVM(), threshold=np.inf),
-               "saber-vae": AnomalyScoreWrapper(gym.make(envs.ENV_ID, config=config), SaberVAE(), threshold=np.inf)}
+    wrapped = {
+        "cvm": AnomalyScoreWrapper(gym.make(envs.ENV_ID, config=config), CVM(), threshold=np.inf),
+        "saber-vae": AnomalyScoreWrapper(gym.make(envs.ENV_ID, config=config), SaberVAE(), threshold=np.inf),
+    }
     stepped = {"plain": plain, **wrapped}
     reference = SaberVAE()  # the whole-window cost, timed outside the env steps
     times: dict[str, list[float]] = defaultdict(list)
@@ -103,15 +106,22 @@ def main() -> None:
     torch.set_num_threads(args.threads)
 
     print(f"median per-step wall time [ms] over {args.steps} steps; torch threads {args.threads}")
-    print("| vehicles | scored/step | plain env.step | + CVM wrapper (ratio) | + SABeR-VAE wrapper (ratio) "
-          "| CVM scoring | SABeR-VAE scoring | SABeR-VAE window_errors | step features |")
+    print(
+        "| vehicles | scored/step | plain env.step | + CVM wrapper (ratio) | + SABeR-VAE wrapper (ratio) "
+        "| CVM scoring | SABeR-VAE scoring | SABeR-VAE window_errors | step features |"
+    )
     print("|---|---|---|---|---|---|---|---|---|")
     for n in args.vehicles:
         r = run(n, args.steps)
-        ratio = lambda name: f"{r[name]:.2f} ({r[name] / r['plain']:.2f}x)"  # noqa: E731
-        print(f"| {n} | {r['scored']:.1f} | {r['plain']:.2f} | {ratio('cvm')} | {ratio('saber-vae')} "
-              f"| {r['cvm scoring']:.3f} | {r['saber-vae scoring']:.3f} | {r['saber-vae window_errors']:.3f} "
-              f"| {r['features']:.3f} |")
+
+        def ratio(name: str, r: dict = r) -> str:
+            return f"{r[name]:.2f} ({r[name] / r['plain']:.2f}x)"
+
+        print(
+            f"| {n} | {r['scored']:.1f} | {r['plain']:.2f} | {ratio('cvm')} | {ratio('saber-vae')} "
+            f"| {r['cvm scoring']:.3f} | {r['saber-vae scoring']:.3f} | {r['saber-vae window_errors']:.3f} "
+            f"| {r['features']:.3f} |"
+        )
 
 
 if __name__ == "__main__":

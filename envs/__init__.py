@@ -1,4 +1,5 @@
 """highway-env scenarios of saber-sim; importing this package registers them with gymnasium."""
+
 from __future__ import annotations
 
 import gymnasium as gym

@@ -9,6 +9,7 @@ layout's subject. Every recorded vehicle is a :class:`~policies.driver.NormalDri
 ignored: it drives itself, so it is a driver of the scene like any other). ``"ego": "agent"``
 adds an agent-controlled ego in the eastbound carriageway that is not recorded.
 """
+
 from __future__ import annotations
 
 from dataclasses import asdict
@@ -79,7 +80,9 @@ class DividedHighwayEnv(AbstractEnv):
 
     def _create_vehicles(self) -> None:
         geo = self.geometry
-        pop = DriverDistribution(**{k: tuple(v) if isinstance(v, list) else v for k, v in self.config["drivers"].items()})
+        pop = DriverDistribution(
+            **{k: tuple(v) if isinstance(v, list) else v for k, v in self.config["drivers"].items()}
+        )
         scene = dict(self.config["scene"])
         rng = self.np_random
         layout = scene["layout"] or NORMAL_LAYOUTS[int(rng.integers(len(NORMAL_LAYOUTS)))]
@@ -89,8 +92,15 @@ class DividedHighwayEnv(AbstractEnv):
         self.road.vehicles = []
         subject = self._spawn(subject_slot, subject_rng, vid=0)
         partner = self._spawn(partner_slot, partner_rng, vid=1)
-        self.scene = {"layout": layout, "behaviour": "normal", "intensity": 0.0, "onset": None,
-                      "duration": None, "acting_vid": None, "partner_vid": 1}
+        self.scene = {
+            "layout": layout,
+            "behaviour": "normal",
+            "intensity": 0.0,
+            "onset": None,
+            "duration": None,
+            "acting_vid": None,
+            "partner_vid": 1,
+        }
         if scene["behaviour"] is not None:
             cls = get_behaviour(scene["behaviour"])
             if layout not in cls.layouts:
@@ -99,8 +109,13 @@ class DividedHighwayEnv(AbstractEnv):
             behaviour = cls(float(scene["intensity"]), float(scene["onset"]), duration, behaviour_rng)
             behaviour.partner = partner
             subject.attach(behaviour)
-            self.scene.update(behaviour=cls.name, intensity=behaviour.intensity, onset=behaviour.onset,
-                              duration=duration, acting_vid=0)
+            self.scene.update(
+                behaviour=cls.name,
+                intensity=behaviour.intensity,
+                onset=behaviour.onset,
+                duration=duration,
+                acting_vid=0,
+            )
         self._spawn_background(background_rng, pop, first_vid=2)
         if self.config["ego"] == "agent":
             self._spawn_agent_ego(rng)
@@ -113,8 +128,16 @@ class DividedHighwayEnv(AbstractEnv):
         edge = edge_of(slot.direction)
         lane_index = (*edge, slot.lane_id)
         lane = self.road.network.get_lane(lane_index)
-        v = NormalDriver(self.road, lane.position(slot.s, 0.0), lane.heading_at(slot.s), slot.speed,
-                         slot.params, rng, vid, target_lane_index=lane_index)
+        v = NormalDriver(
+            self.road,
+            lane.position(slot.s, 0.0),
+            lane.heading_at(slot.s),
+            slot.speed,
+            slot.params,
+            rng,
+            vid,
+            target_lane_index=lane_index,
+        )
         self.road.vehicles.append(v)
         return v
 
@@ -181,4 +204,3 @@ class DividedHighwayEnv(AbstractEnv):
 
     def _is_truncated(self) -> bool:
         return self.time >= self.config["duration"]
-

@@ -6,10 +6,11 @@ the named manoeuvre happens (MAAD's normal manoeuvres: side by side, overtaking 
 left, following, opposite-direction traffic). Longitudinal positions ``s`` are measured
 along each lane from its start, i.e. in the lane's direction of travel.
 """
+
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, replace
-from typing import Callable
 
 import numpy as np
 
@@ -84,8 +85,7 @@ def following(rng, geo, duration, a, b) -> tuple[Slot, Slot]:
     lead = b
     # IDM needs a desired speed above the leader's to close up to a normal gap; a high
     # lane-change threshold makes this driver one who follows and never changes lane.
-    follow = replace(a, desired_speed=float(lead.desired_speed + rng.uniform(5.0, 8.0)),
-                     lane_change_gain=float("inf"))
+    follow = replace(a, desired_speed=float(lead.desired_speed + rng.uniform(5.0, 8.0)), lane_change_gain=float("inf"))
     gap = a.jam_gap + follow.time_headway * lead.desired_speed * rng.uniform(1.0, 1.3)
     return Slot(d, lane, s, follow, lead.desired_speed), Slot(d, lane, s + gap, lead)
 

@@ -9,6 +9,7 @@ carriageway is the fast lane next to the divider and higher ids lie further righ
 Each carriageway is its own directed edge of the :class:`RoadNetwork` ("e0"->"e1" eastbound,
 "w0"->"w1" westbound), so `next_lane` never turns a vehicle into the other direction.
 """
+
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
@@ -80,8 +81,11 @@ def build_network(geometry: RoadGeometry) -> RoadNetwork:
             left = c if k == 0 else s
             right = c if k == n - 1 else none
             lane = StraightLane(
-                [start_x, y], [end_x, y], width=geometry.lane_width,
-                line_types=(left, right), speed_limit=geometry.speed_limit,
+                [start_x, y],
+                [end_x, y],
+                width=geometry.lane_width,
+                line_types=(left, right),
+                speed_limit=geometry.speed_limit,
             )
             net.add_lane(*edge_of(direction), lane)
     return net

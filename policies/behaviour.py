@@ -17,6 +17,7 @@ change IDM parameters and return ``None`` from ``control`` so the IDM keeps driv
 ``dynamics`` (replace the vehicle's state integration, e.g. a slip model), ``label``.
 ``partner`` is the scene's designated neighbour (victim, leader...), or None.
 """
+
 from __future__ import annotations
 
 from typing import ClassVar

@@ -1,4 +1,5 @@
 """Low-level controllers shared by the normal driver and the anomaly behaviours."""
+
 from __future__ import annotations
 
 import numpy as np

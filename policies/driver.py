@@ -9,6 +9,7 @@ An anomaly :class:`~policies.behaviour.Behaviour` attached to a driver takes ove
 control (and optionally its dynamics) between onset and end; outside that window the
 driver drives normally.
 """
+
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
@@ -52,7 +53,9 @@ class DriverDistribution:
             jam_gap=float(rng.uniform(*self.jam_gap)),
             politeness=float(rng.uniform(*self.politeness)),
             keep_right=self.keep_right,
-            lane_change_gain=float(self.lane_change_gain_median * np.exp(rng.normal(0.0, self.lane_change_gain_log_std))),
+            lane_change_gain=float(
+                self.lane_change_gain_median * np.exp(rng.normal(0.0, self.lane_change_gain_log_std))
+            ),
             speed_fluctuation=self.speed_fluctuation,
             speed_fluctuation_tau=self.speed_fluctuation_tau,
             lateral_fluctuation=self.lateral_fluctuation,
@@ -110,8 +113,15 @@ class NormalDriver(IDMVehicle):
         vid: int,
         target_lane_index: LaneIndex | None = None,
     ) -> None:
-        super().__init__(road, position, heading, speed, target_lane_index=target_lane_index,
-                         target_speed=params.desired_speed, timer=float(rng.uniform(0, self.LANE_CHANGE_DELAY)))
+        super().__init__(
+            road,
+            position,
+            heading,
+            speed,
+            target_lane_index=target_lane_index,
+            target_speed=params.desired_speed,
+            timer=float(rng.uniform(0, self.LANE_CHANGE_DELAY)),
+        )
         self.params = params
         self.rng = rng
         self.vid = vid

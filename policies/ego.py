@@ -35,6 +35,7 @@ first rule that applies:
 
 Keep-right is off while reacting (it would undo rule 1).
 """
+
 from __future__ import annotations
 
 from collections.abc import Mapping
@@ -102,8 +103,9 @@ class PassiveEgo:
             along the road, ahead or behind, of the ego.
     """
 
-    def __init__(self, cruise_speed: float = 25.0, time_headway: float = 1.5, min_ttc: float = 4.0,
-                 lane_change_gap: float = 20.0) -> None:
+    def __init__(
+        self, cruise_speed: float = 25.0, time_headway: float = 1.5, min_ttc: float = 4.0, lane_change_gap: float = 20.0
+    ) -> None:
         self.cruise_speed = cruise_speed
         self.time_headway = time_headway
         self.min_ttc = min_ttc
@@ -154,15 +156,21 @@ class PassiveEgo:
         """Lane indices left (toward the divider) and right of the ego in its own carriageway, None at its edge."""
         _from, _to, lane_id = env.vehicle.lane_index
         n = len(env.road.network.graph[_from][_to])
-        return ((_from, _to, lane_id - 1) if lane_id > 0 else None,
-                (_from, _to, lane_id + 1) if lane_id < n - 1 else None)
+        return (
+            (_from, _to, lane_id - 1) if lane_id > 0 else None,
+            (_from, _to, lane_id + 1) if lane_id < n - 1 else None,
+        )
 
     def lane_free(self, env, lane_index: tuple) -> bool:
         """Whether no other vehicle in that lane is within ``lane_change_gap`` [m] along it of the ego."""
         lane = env.road.network.get_lane(lane_index)
         s_ego, _ = _along(lane, env.vehicle)
-        return not any(v is not env.vehicle and in_lane(lane, v.position)
-                       and abs(_along(lane, v)[0] - s_ego) < self.lane_change_gap for v in env.road.vehicles)
+        return not any(
+            v is not env.vehicle
+            and in_lane(lane, v.position)
+            and abs(_along(lane, v)[0] - s_ego) < self.lane_change_gap
+            for v in env.road.vehicles
+        )
 
 
 class ReactiveEgo(PassiveEgo):
@@ -174,9 +182,16 @@ class ReactiveEgo(PassiveEgo):
         react_range: [m] a flagged vehicle further than this along the lane is ignored.
     """
 
-    def __init__(self, cruise_speed: float = 25.0, time_headway: float = 1.5, min_ttc: float = 4.0,
-                 lane_change_gap: float = 20.0, react_speed: float = 15.0, react_headway: float = 3.0,
-                 react_range: float = 120.0) -> None:
+    def __init__(
+        self,
+        cruise_speed: float = 25.0,
+        time_headway: float = 1.5,
+        min_ttc: float = 4.0,
+        lane_change_gap: float = 20.0,
+        react_speed: float = 15.0,
+        react_headway: float = 3.0,
+        react_range: float = 120.0,
+    ) -> None:
         super().__init__(cruise_speed, time_headway, min_ttc, lane_change_gap)
         self.react_speed = react_speed
         self.react_headway = react_headway
@@ -198,10 +213,15 @@ class ReactiveEgo(PassiveEgo):
         """Road vehicles (not the ego) scored above ``threshold`` and within ``react_range`` [m] along the lane."""
         ego = env.vehicle
         s_ego, _ = _along(ego.lane, ego)
-        return [v for v in env.road.vehicles
-                if v is not ego and getattr(v, "vid", None) is not None and v.vid >= 0
-                and vehicle_scores.get(v.vid, -np.inf) > threshold
-                and abs(_along(ego.lane, v)[0] - s_ego) <= self.react_range]
+        return [
+            v
+            for v in env.road.vehicles
+            if v is not ego
+            and getattr(v, "vid", None) is not None
+            and v.vid >= 0
+            and vehicle_scores.get(v.vid, -np.inf) > threshold
+            and abs(_along(ego.lane, v)[0] - s_ego) <= self.react_range
+        ]
 
     def away_lane(self, env, flagged: list) -> int | None:
         """LANE_LEFT / LANE_RIGHT to the free neighbour lane furthest sideways from the nearest flagged vehicle."""

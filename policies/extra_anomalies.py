@@ -19,6 +19,7 @@ or stress-test a trained detector on it:
 Every parameter goes linearly with the episode's intensity from its mild value (0) to its
 severe value (1); randomness comes only from the behaviour's own generator ``self.rng``.
 """
+
 from __future__ import annotations
 
 from types import SimpleNamespace
@@ -62,8 +63,10 @@ class SuddenBraking(Anomaly):
         self.final_speed = self.speed_factor * driver.speed
 
     def control(self, driver) -> dict:
-        return {"steering": self.steer(driver, self.lane_index, driver.lateral_offset),
-                "acceleration": speed_toward(driver, self.final_speed, limit=self.deceleration)}
+        return {
+            "steering": self.steer(driver, self.lane_index, driver.lateral_offset),
+            "acceleration": speed_toward(driver, self.final_speed, limit=self.deceleration),
+        }
 
 
 def mirrored(driver) -> SimpleNamespace:
@@ -73,8 +76,14 @@ def mirrored(driver) -> SimpleNamespace:
     and interaction term of :class:`~policies.anomalies.common.Anomaly` see a reversing car
     brake for the vehicles behind it, which it drives towards.
     """
-    return SimpleNamespace(position=driver.position, velocity=driver.velocity, heading=driver.heading + np.pi,
-                           speed=-driver.speed, road=driver.road, params=driver.params)
+    return SimpleNamespace(
+        position=driver.position,
+        velocity=driver.velocity,
+        heading=driver.heading + np.pi,
+        speed=-driver.speed,
+        road=driver.road,
+        params=driver.params,
+    )
 
 
 class Reversing(Anomaly):
@@ -118,15 +127,19 @@ class Reversing(Anomaly):
 
     def control(self, driver) -> dict:
         if driver.speed > 0.0:  # still rolling forwards
-            return {"steering": self.steer(driver, self.lane_index, driver.lateral_offset),
-                    "acceleration": -self.deceleration}
+            return {
+                "steering": self.steer(driver, self.lane_index, driver.lateral_offset),
+                "acceleration": -self.deceleration,
+            }
         s, r = self.lane.local_coordinates(driver.position)
         correction = np.clip(self.REVERSE_GAIN * (r - driver.lateral_offset), -self.MAX_CORRECTION, self.MAX_CORRECTION)
         mirror = mirrored(driver)
         backwards = speed_toward(mirror, self.reverse_speed, limit=self.reverse_acceleration)
         backwards += self.braking(mirror, [self.lane_index])
-        return {"steering": -steering_for_heading(driver, self.lane.heading_at(s) + correction),
-                "acceleration": -backwards}
+        return {
+            "steering": -steering_for_heading(driver, self.lane.heading_at(s) + correction),
+            "acceleration": -backwards,
+        }
 
 
 class ErraticSpeeding(Anomaly):

@@ -1,4 +1,5 @@
 """Atomic writes: a crash leaves the old output or none, never a half-written one."""
+
 from __future__ import annotations
 
 import os

@@ -1,4 +1,5 @@
 """The ``saber-sim`` command line: argument parsing only, calling the library."""
+
 from __future__ import annotations
 
 import argparse
@@ -53,8 +54,9 @@ def cmd_generate(args) -> int:
     ).validate()
     if args.workers < 1:
         raise ValueError(f"--workers must be >= 1, got {args.workers}")
-    meta = generate(preset, args.seed, args.out, workers=args.workers, overwrite=args.overwrite,
-                    progress=not args.no_progress)
+    meta = generate(
+        preset, args.seed, args.out, workers=args.workers, overwrite=args.overwrite, progress=not args.no_progress
+    )
     if args.maad_export:
         from saber_sim.data.io import read_dataset
         from saber_sim.data.maad import export_maad
@@ -104,8 +106,16 @@ def _add_train(sub) -> None:
 def cmd_train(args) -> int:
     from saber_sim.training import train_run
 
-    path = train_run(args.model, args.data, args.out, seed=args.seed, epochs=args.epochs, device=args.device,
-                     resume=args.resume, progress=not args.no_progress)
+    path = train_run(
+        args.model,
+        args.data,
+        args.out,
+        seed=args.seed,
+        epochs=args.epochs,
+        device=args.device,
+        resume=args.resume,
+        progress=not args.no_progress,
+    )
     print(path)
     return 0
 
@@ -117,13 +127,16 @@ def _add_evaluate(sub) -> None:
     p.add_argument("--data", required=True, help="dataset folder")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--runs", nargs="*", default=[], help="run folders or checkpoints to evaluate")
-    p.add_argument("--scores", nargs="*", default=[],
-                   help="outside frame scores (parquet/csv: episode_id, t, model, seed, score)")
+    p.add_argument(
+        "--scores", nargs="*", default=[], help="outside frame scores (parquet/csv: episode_id, t, model, seed, score)"
+    )
     p.add_argument("--models", help=f"train these first (comma-separated; from {', '.join(available())})")
     p.add_argument("--seeds", type=int, default=1, help="with --models: train seeds 0..K-1 of each model")
     p.add_argument("--epochs", type=int, help="with --models: maximum epochs")
     p.add_argument("--device", default="cpu")
-    p.add_argument("--episodes", type=int, nargs="*", help="test episodes to plot (default: normal, off-road, wrong-way)")
+    p.add_argument(
+        "--episodes", type=int, nargs="*", help="test episodes to plot (default: normal, off-road, wrong-way)"
+    )
     p.add_argument("--no-plots", action="store_true")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_evaluate)
@@ -141,12 +154,23 @@ def cmd_evaluate(args) -> int:
         for model in [m.strip() for m in args.models.split(",") if m.strip()]:
             for seed in range(args.seeds):
                 run = Path(args.out) / "runs" / f"{model}-seed{seed}"
-                train_run(model, args.data, run, seed=seed, epochs=args.epochs, device=args.device,
-                          resume=(run / "checkpoint.pt").exists(), progress=not args.no_progress)
+                train_run(
+                    model,
+                    args.data,
+                    run,
+                    seed=seed,
+                    epochs=args.epochs,
+                    device=args.device,
+                    resume=(run / "checkpoint.pt").exists(),
+                    progress=not args.no_progress,
+                )
                 runs.append(run)
-    result = evaluate(args.data, runs, args.out, extra_scores=args.scores, episodes=args.episodes,
-                      plots=not args.no_plots)
-    print(f"dataset {result['report']['dataset']['preset']} (content {result['report']['dataset']['content_hash'][:12]})")
+    result = evaluate(
+        args.data, runs, args.out, extra_scores=args.scores, episodes=args.episodes, plots=not args.no_plots
+    )
+    print(
+        f"dataset {result['report']['dataset']['preset']} (content {result['report']['dataset']['content_hash'][:12]})"
+    )
     print("\nTable 1 (percent, mean ± std over seeds)\n" + to_markdown(result["table1"]))
     print("Table 3: AUROC per anomaly class\n" + to_markdown(result["table3"]))
     print(f"outputs in {args.out}")
@@ -155,19 +179,35 @@ def cmd_evaluate(args) -> int:
 
 def _add_stress(sub) -> None:
     p = sub.add_parser("stress", help="score a trained run on new episodes of a plug-in anomaly type")
-    p.add_argument("--checkpoint", required=True,
-                   help="run folder or checkpoint.pt (its stored dataset config sets the scenes)")
-    p.add_argument("--anomaly", required=True, metavar="MODULE:CLASS",
-                   help="behaviour class, e.g. policies.extra_anomalies:SuddenBraking (the current folder is searched)")
+    p.add_argument(
+        "--checkpoint", required=True, help="run folder or checkpoint.pt (its stored dataset config sets the scenes)"
+    )
+    p.add_argument(
+        "--anomaly",
+        required=True,
+        metavar="MODULE:CLASS",
+        help="behaviour class, e.g. policies.extra_anomalies:SuddenBraking (the current folder is searched)",
+    )
     p.add_argument("--episodes", type=int, default=50, help="anomaly episodes (default: 50)")
-    p.add_argument("--normal-episodes", type=int,
-                   help="normal episodes (default: the training preset's test-split share, maad-v2: 25 per 55)")
+    p.add_argument(
+        "--normal-episodes",
+        type=int,
+        help="normal episodes (default: the training preset's test-split share, maad-v2: 25 per 55)",
+    )
     p.add_argument("--seed", type=int, default=0, help="episode seed (streams apart from any dataset's)")
-    p.add_argument("--intensity", type=float, nargs=2, metavar=("LOW", "HIGH"),
-                   help="intensity range in [0, 1] (default: the training preset's)")
+    p.add_argument(
+        "--intensity",
+        type=float,
+        nargs=2,
+        metavar=("LOW", "HIGH"),
+        help="intensity range in [0, 1] (default: the training preset's)",
+    )
     p.add_argument("--out", help="folder for metrics.json, metrics.md and scores.parquet")
-    p.add_argument("--closed-loop", action="store_true",
-                   help="also run every stress episode closed loop (reactive vs passive ego) and report it")
+    p.add_argument(
+        "--closed-loop",
+        action="store_true",
+        help="also run every stress episode closed loop (reactive vs passive ego) and report it",
+    )
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_stress)
 
@@ -181,8 +221,16 @@ def cmd_stress(args) -> int:
         from saber_sim.closed_loop import register_stress_section
 
         register_stress_section()
-    report = stress_test(args.checkpoint, args.anomaly, episodes=args.episodes, normal_episodes=args.normal_episodes,
-                         seed=args.seed, out=args.out, intensity=args.intensity, progress=not args.no_progress)
+    report = stress_test(
+        args.checkpoint,
+        args.anomaly,
+        episodes=args.episodes,
+        normal_episodes=args.normal_episodes,
+        seed=args.seed,
+        out=args.out,
+        intensity=args.intensity,
+        progress=not args.no_progress,
+    )
     print(stress_markdown(report))
     if "closed_loop" in report:
         from saber_sim.atomic import write_text
@@ -201,8 +249,11 @@ def _add_closed_loop(sub) -> None:
     p = sub.add_parser("closed-loop", help="reactive vs passive ego on seeded episodes, with the online anomaly flag")
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--checkpoint", help="run folder or checkpoint.pt (its stored dataset config sets the scenes)")
-    src.add_argument("--model", choices=("cvm",),
-                     help="untrained baseline; its threshold is set on the preset's normal validation episodes")
+    src.add_argument(
+        "--model",
+        choices=("cvm",),
+        help="untrained baseline; its threshold is set on the preset's normal validation episodes",
+    )
     p.add_argument("--preset", help="with --model: preset id or name (default: maad); a checkpoint brings its own")
     p.add_argument("--episodes", type=int, default=5, help="episodes per anomaly class (default: 5)")
     p.add_argument("--normal-episodes", type=int, default=5, help="normal episodes (default: 5)")
@@ -236,8 +287,15 @@ def cmd_closed_loop(args) -> int:
     for b in behaviours:
         get_behaviour(b)  # unknown names fail before any episode runs
     causal_threshold(detector, preset, args.seed)  # the online score needs its own threshold
-    report = closed_loop_eval(detector, preset, behaviours, args.episodes, args.normal_episodes, seed=args.seed,
-                              background_vehicles=args.background_vehicles)
+    report = closed_loop_eval(
+        detector,
+        preset,
+        behaviours,
+        args.episodes,
+        args.normal_episodes,
+        seed=args.seed,
+        background_vehicles=args.background_vehicles,
+    )
     table = closed_loop_markdown(report)
     print(table)
     if args.out:

@@ -29,6 +29,7 @@ Definitions (per mode, "reactive" and "passive"; dt is the policy step [s]):
   over the steps; reported as the minimum over episodes (``min_ttc``) and the mean of the
   finite per-episode minima (``mean_min_ttc``); None when never closing.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -55,12 +56,14 @@ TARGET_SPEEDS = tuple(float(v) for v in range(0, 35, 5))
 MODES = ("reactive", "passive")
 
 
-def episode_plan(preset: Preset, behaviours: Sequence[str], episodes_per_class: int, normal_episodes: int,
-                 seed: int) -> list[tuple[str, dict, int]]:
+def episode_plan(
+    preset: Preset, behaviours: Sequence[str], episodes_per_class: int, normal_episodes: int, seed: int
+) -> list[tuple[str, dict, int]]:
     """``(behaviour, scene config, env seed)`` of every episode: normal ones first, then each class."""
     if episodes_per_class < 1 or normal_episodes < 0:
-        raise ValueError(f"need episodes per class >= 1 and normal episodes >= 0, got {episodes_per_class} "
-                         f"and {normal_episodes}")
+        raise ValueError(
+            f"need episodes per class >= 1 and normal episodes >= 0, got {episodes_per_class} and {normal_episodes}"
+        )
     kinds = ["normal"] * normal_episodes + [b for b in behaviours for _ in range(episodes_per_class)]
     plan = []
     for behaviour, child in zip(kinds, np.random.SeedSequence([CLOSED_LOOP_STREAM, seed]).spawn(len(kinds))):
@@ -81,8 +84,13 @@ def run_episode(wrapper: AnomalyScoreWrapper, ego: PassiveEgo, config: dict, env
     while True:
         flags.append(bool(info["anomaly_flag"]))
         min_ttc = min(min_ttc, ttc_ahead(env.road, env.vehicle))
-        if (delay is None and onset is not None and t * dt >= onset - 1e-9 and flags[-1]
-                and info["anomaly_label"] != NORMAL):
+        if (
+            delay is None
+            and onset is not None
+            and t * dt >= onset - 1e-9
+            and flags[-1]
+            and info["anomaly_label"] != NORMAL
+        ):
             delay = t * dt - onset
         if done:
             break
@@ -91,14 +99,28 @@ def run_episode(wrapper: AnomalyScoreWrapper, ego: PassiveEgo, config: dict, env
         t += 1
         done = terminated or truncated
     rising = int(np.sum(np.diff(np.r_[False, flags].astype(int)) == 1))
-    return {"steps": len(flags), "hours": len(flags) * dt / 3600.0, "onset": onset, "detection_delay": delay,
-            "false_alarms": rising, "crashed": bool(env.vehicle.crashed), "min_ttc": min_ttc,
-            "start": hashlib.sha256(start.tobytes()).hexdigest()[:16]}
+    return {
+        "steps": len(flags),
+        "hours": len(flags) * dt / 3600.0,
+        "onset": onset,
+        "detection_delay": delay,
+        "false_alarms": rising,
+        "crashed": bool(env.vehicle.crashed),
+        "min_ttc": min_ttc,
+        "start": hashlib.sha256(start.tobytes()).hexdigest()[:16],
+    }
 
 
-def closed_loop_eval(detector: Detector, preset: Preset, behaviours: Sequence[str], episodes_per_class: int = 5,
-                     normal_episodes: int = 5, seed: int = 0, background_vehicles: int = 4,
-                     threshold: float | None = None) -> dict:
+def closed_loop_eval(
+    detector: Detector,
+    preset: Preset,
+    behaviours: Sequence[str],
+    episodes_per_class: int = 5,
+    normal_episodes: int = 5,
+    seed: int = 0,
+    background_vehicles: int = 4,
+    threshold: float | None = None,
+) -> dict:
     """Run every planned episode with the reactive and the passive ego; the JSON-ready report.
 
     ``threshold`` [m] flags AS_t (None: ``detector.threshold_``). The report holds the run's
@@ -107,10 +129,15 @@ def closed_loop_eval(detector: Detector, preset: Preset, behaviours: Sequence[st
     false alarms), and every episode's record (``episodes``); definitions in the module docstring.
     """
     plan = episode_plan(preset, behaviours, episodes_per_class, normal_episodes, seed)
-    base = {**base_config(preset), "ego": "agent", "background_vehicles": int(background_vehicles),
-            "action": {"type": "DiscreteMetaAction", "target_speeds": list(TARGET_SPEEDS)}}
-    wrapper = AnomalyScoreWrapper(DividedHighwayEnv(config=base), detector, threshold=threshold, block=preset.block,
-                                  score_ego=False)
+    base = {
+        **base_config(preset),
+        "ego": "agent",
+        "background_vehicles": int(background_vehicles),
+        "action": {"type": "DiscreteMetaAction", "target_speeds": list(TARGET_SPEEDS)},
+    }
+    wrapper = AnomalyScoreWrapper(
+        DividedHighwayEnv(config=base), detector, threshold=threshold, block=preset.block, score_ego=False
+    )
     egos = {"reactive": ReactiveEgo(), "passive": PassiveEgo()}
     records = []
     for i, (behaviour, scene, env_seed) in enumerate(plan):
@@ -163,23 +190,36 @@ def _summary(df: pd.DataFrame) -> dict:
 
 def closed_loop_markdown(report: dict) -> str:
     """The report as a Markdown table: one row per class, normal and overall; cells ``reactive / passive``."""
-    cols = [("detected", "detected [%]", 100.0), ("detection_delay", "delay [s]", 1.0),
-            ("false_alarms_per_hour", "false alarms [1/h]", 1.0), ("collision_rate", "collisions [%]", 100.0),
-            ("min_ttc", "min TTC [s]", 1.0), ("mean_min_ttc", "mean min TTC [s]", 1.0)]
+    cols = [
+        ("detected", "detected [%]", 100.0),
+        ("detection_delay", "delay [s]", 1.0),
+        ("false_alarms_per_hour", "false alarms [1/h]", 1.0),
+        ("collision_rate", "collisions [%]", 100.0),
+        ("min_ttc", "min TTC [s]", 1.0),
+        ("mean_min_ttc", "mean min TTC [s]", 1.0),
+    ]
 
     def cell(r: dict, key: str, scale: float) -> str:
         return " / ".join("n/a" if r[m][key] is None else f"{r[m][key] * scale:.1f}" for m in MODES)
 
-    rows = [(b, s) for b, s in report["classes"].items()] + [("normal", report["normal"]),
-                                                              ("overall", report["overall"])]
+    rows = [(b, s) for b, s in report["classes"].items()] + [
+        ("normal", report["normal"]),
+        ("overall", report["overall"]),
+    ]
     head = ["class", "episodes"] + [name for _, name, _ in cols]
-    lines = [f"## Closed loop: {report['model']} on {report['preset']} (threshold {report['threshold']:.3g} m, "
-             f"{report['background_vehicles']} background vehicles, seed {report['seed']})\n",
-             "Cells: reactive / passive ego.\n",
-             "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    lines = [
+        f"## Closed loop: {report['model']} on {report['preset']} (threshold {report['threshold']:.3g} m, "
+        f"{report['background_vehicles']} background vehicles, seed {report['seed']})\n",
+        "Cells: reactive / passive ego.\n",
+        "| " + " | ".join(head) + " |",
+        "|" + "---|" * len(head),
+    ]
     for name, s in rows:
-        lines.append("| " + " | ".join([name, str(s["reactive"]["episodes"])]
-                                       + [cell(s, key, scale) for key, _, scale in cols]) + " |")
+        lines.append(
+            "| "
+            + " | ".join([name, str(s["reactive"]["episodes"])] + [cell(s, key, scale) for key, _, scale in cols])
+            + " |"
+        )
     return "\n".join(lines) + "\n"
 
 
@@ -191,8 +231,13 @@ def causal_threshold(detector: Detector, preset: Preset, seed: int = 0, episodes
     scores (the wrapper's score, see :mod:`saber_sim.online`): a threshold set on offline
     scores is not calibrated for the online score.
     """
-    val_preset = customise(preset, train_episodes=0, test_normal_episodes=0, test_per_class=0,
-                           val_episodes=episodes if episodes is not None else preset.val_episodes)
+    val_preset = customise(
+        preset,
+        train_episodes=0,
+        test_normal_episodes=0,
+        test_per_class=0,
+        val_episodes=episodes if episodes is not None else preset.val_episodes,
+    )
     val = generate_tables(val_preset, seed, progress=False)["val"]
     frames, _ = score_table(detector, val, preset.dt, causal=True)
     s = frames["score"].to_numpy(float)
@@ -215,8 +260,14 @@ def closed_loop_section(run) -> dict:
     counts, and its episode entropy as seed.
     """
     causal_threshold(run.detector, run.preset, seed=run.entropy, episodes=STRESS_CALIBRATION_EPISODES)
-    return closed_loop_eval(run.detector, run.preset, (run.behaviour.name,), run.preset.test_per_class,
-                            run.preset.test_normal_episodes, seed=run.entropy)
+    return closed_loop_eval(
+        run.detector,
+        run.preset,
+        (run.behaviour.name,),
+        run.preset.test_per_class,
+        run.preset.test_normal_episodes,
+        seed=run.entropy,
+    )
 
 
 def register_stress_section() -> None:

@@ -12,6 +12,7 @@ Outputs in ``out/``:
 - ``roc.png``, ``episodes/*.png`` (trajectories by label with the score curve) and
   ``latent.png`` (the latent space of the test windows, for models that expose one).
 """
+
 from __future__ import annotations
 
 import json
@@ -24,7 +25,16 @@ from sklearn.metrics import roc_curve
 from saber_sim.atomic import write_atomic, write_text
 from saber_sim.data.io import dataset_geometry, read_dataset, read_meta
 from saber_sim.features import FrameTensors, frame_tensors, gather, window_starts
-from saber_sim.metrics import INTENSITY_BINS, frame_table, join_scores, run_metrics, summarise, table1, table3, to_markdown
+from saber_sim.metrics import (
+    INTENSITY_BINS,
+    frame_table,
+    join_scores,
+    run_metrics,
+    summarise,
+    table1,
+    table3,
+    to_markdown,
+)
 from saber_sim.models import detector_from_checkpoint
 from saber_sim.scoring import score_frames
 from saber_sim.training import check_compatible, load_finished_run
@@ -45,8 +55,11 @@ def score_runs(meta: dict, tensors: FrameTensors, runs: list[str | Path]) -> tup
         vehicles.append(v.assign(model=det.name, seed=seed))
         detectors[(det.name, seed)] = det
     empty = pd.DataFrame(columns=SCORE_COLUMNS)
-    return (pd.concat(frames, ignore_index=True) if frames else empty,
-            pd.concat(vehicles, ignore_index=True) if vehicles else empty, detectors)
+    return (
+        pd.concat(frames, ignore_index=True) if frames else empty,
+        pd.concat(vehicles, ignore_index=True) if vehicles else empty,
+        detectors,
+    )
 
 
 def read_scores(path: str | Path) -> pd.DataFrame:
@@ -59,8 +72,14 @@ def read_scores(path: str | Path) -> pd.DataFrame:
     return df[SCORE_COLUMNS]
 
 
-def evaluate(data: str | Path, runs: list[str | Path], out: str | Path, extra_scores: list[str | Path] = (),
-             episodes: list[int] | None = None, plots: bool = True) -> dict:
+def evaluate(
+    data: str | Path,
+    runs: list[str | Path],
+    out: str | Path,
+    extra_scores: list[str | Path] = (),
+    episodes: list[int] | None = None,
+    plots: bool = True,
+) -> dict:
     """Score ``runs`` (and ``extra_scores``) on the test split; write the outputs listed in the module docstring."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -96,8 +115,16 @@ def evaluate(data: str | Path, runs: list[str | Path], out: str | Path, extra_sc
     return {"table1": t1, "table3": t3, "table3_intensity": t3i, "report": report}
 
 
-def write_plots(out: Path, data, test: pd.DataFrame, tensors: FrameTensors, labels: pd.DataFrame,
-                scores: pd.DataFrame, detectors: dict, episodes: list[int] | None) -> None:
+def write_plots(
+    out: Path,
+    data,
+    test: pd.DataFrame,
+    tensors: FrameTensors,
+    labels: pd.DataFrame,
+    scores: pd.DataFrame,
+    detectors: dict,
+    episodes: list[int] | None,
+) -> None:
     """ROC curves (first run of each model), chosen episodes' score curves, the latent space."""
     from saber_sim.plots import plot_episode_scores, plot_latent, plot_roc
 
@@ -154,8 +181,10 @@ def _preferred_model(scores: pd.DataFrame) -> str:
 def _summary_json(overall: pd.DataFrame) -> dict:
     metrics = ["auroc", "aupr_abnormal", "aupr_normal", "fpr95"]
     s = summarise(overall, metrics)
-    return {model: {m: {stat: s.loc[model, (m, stat)] for stat in ("mean", "std", "n")} for m in metrics}
-            for model in s.index}
+    return {
+        model: {m: {stat: s.loc[model, (m, stat)] for stat in ("mean", "std", "n")} for m in metrics}
+        for model in s.index
+    }
 
 
 def plain(x):

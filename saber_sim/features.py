@@ -12,6 +12,7 @@ A table (``saber_sim.data.schema``) is first turned into dense per-frame tensors
 those frames, and :func:`gather` materialises a batch of windows. The online wrapper feeds
 its rolling buffer, a small table of the same schema, through the same two functions.
 """
+
 from __future__ import annotations
 
 from collections.abc import Mapping
@@ -63,12 +64,29 @@ class WindowBatch:
 
 
 FEATURE_COLUMNS = (
-    "episode_id", "t", "vehicle_id", "x", "y", "vx", "vy", "label",
-    "front_x", "front_y", "front_ok", "left_x", "left_y", "left_ok", "right_x", "right_y", "right_ok",
+    "episode_id",
+    "t",
+    "vehicle_id",
+    "x",
+    "y",
+    "vx",
+    "vy",
+    "label",
+    "front_x",
+    "front_y",
+    "front_ok",
+    "left_x",
+    "left_y",
+    "left_ok",
+    "right_x",
+    "right_y",
+    "right_ok",
 )
 
 
-def frame_tensors(table: pd.DataFrame | Mapping[str, np.ndarray], dt: float, n_slots: int | None = None) -> FrameTensors:
+def frame_tensors(
+    table: pd.DataFrame | Mapping[str, np.ndarray], dt: float, n_slots: int | None = None
+) -> FrameTensors:
     """Dense per-frame tensors of a table, episodes in ascending ``episode_id``, steps in order.
 
     ``table`` is a DataFrame in the dataset schema, or a mapping of its columns to arrays
@@ -132,7 +150,9 @@ def frame_tensors(table: pd.DataFrame | Mapping[str, np.ndarray], dt: float, n_s
     vehicle_id[frame, slot] = vids
 
     frame_episode = np.repeat(ep_keys, ep_len)
-    frame_t = np.concatenate([np.arange(a, b + 1) for a, b in zip(t_min, t_max)]) if len(ep_keys) else np.zeros(0, np.int64)
+    frame_t = (
+        np.concatenate([np.arange(a, b + 1) for a, b in zip(t_min, t_max)]) if len(ep_keys) else np.zeros(0, np.int64)
+    )
     return FrameTensors(X, C, L, L_mask, present, label, frame_episode, frame_t.astype(np.int64), vehicle_id)
 
 

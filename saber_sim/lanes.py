@@ -15,6 +15,7 @@ distance). highway-env's own ``get_closest_lane_index`` adds a heading term, whi
 a wrong-way car near the divider to the other carriageway. Off-road vehicles get the nodes
 of the nearest lane.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -91,9 +92,7 @@ class LaneGraph:
         front = self._point(rows, s_front)
         left, left_ok = self._beside(self._left[rows], front)
         right, right_ok = self._beside(self._right[rows], front)
-        return LaneNodes(
-            [self.indexes[k] for k in rows], front, np.ones(len(p), bool), left, left_ok, right, right_ok
-        )
+        return LaneNodes([self.indexes[k] for k in rows], front, np.ones(len(p), bool), left, left_ok, right, right_ok)
 
     def _point(self, rows: np.ndarray, s: np.ndarray) -> np.ndarray:
         """Centre-line points at longitudinal ``s`` on lanes ``rows``. (M, 2)"""

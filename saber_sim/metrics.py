@@ -16,6 +16,7 @@ Protocol (Wiederer et al., ``src/evaluation.py``):
    :func:`to_markdown` to render them. Metric values are fractions in [0, 1]; the Markdown
    shows percent with one decimal.
 """
+
 from __future__ import annotations
 
 from collections.abc import Sequence
@@ -62,7 +63,9 @@ def frame_table(rows: pd.DataFrame) -> pd.DataFrame:
     _require(rows, ["episode_id", "t", "vehicle_id", "label", "behavior", "intensity"], "vehicle table")
     bad = sorted(set(np.unique(rows["label"]).tolist()) - {NORMAL, ABNORMAL, IGNORE})
     if bad:
-        raise ValueError(f"vehicle table has label codes {bad}; expected {NORMAL} normal, {ABNORMAL} abnormal, {IGNORE} ignore")
+        raise ValueError(
+            f"vehicle table has label codes {bad}; expected {NORMAL} normal, {ABNORMAL} abnormal, {IGNORE} ignore"
+        )
     rows = rows.sort_values(FRAME_KEYS + ["vehicle_id"], kind="stable")
     frames = rows.groupby(FRAME_KEYS, sort=True)["label"].max().astype(np.int8).reset_index()
     acting = rows.loc[rows["behavior"] != "normal", FRAME_KEYS + ["behavior", "intensity"]]
@@ -124,9 +127,13 @@ def binary_metrics(y: np.ndarray, s: np.ndarray) -> dict[str, float]:
     if y.shape != s.shape or y.ndim != 1:
         raise ValueError(f"labels and scores must be 1-D of the same length, got shapes {y.shape} and {s.shape}")
     if not np.isin(y, (0, 1)).all():
-        raise ValueError(f"labels must be 0 (normal) or 1 (abnormal), got {sorted(set(np.unique(y).tolist()) - {0, 1})}")
+        raise ValueError(
+            f"labels must be 0 (normal) or 1 (abnormal), got {sorted(set(np.unique(y).tolist()) - {0, 1})}"
+        )
     if not np.isfinite(s).all():
-        raise ValueError(f"{int((~np.isfinite(s)).sum())} scores are NaN or infinite; drop unscored frames first (join_scores)")
+        raise ValueError(
+            f"{int((~np.isfinite(s)).sum())} scores are NaN or infinite; drop unscored frames first (join_scores)"
+        )
     n_abnormal = int(y.sum())
     if n_abnormal == 0 or n_abnormal == len(y):
         raise ValueError(
@@ -170,8 +177,13 @@ def _group_auroc(evaluated: pd.DataFrame, group: np.ndarray, order: Sequence[str
         mine = abnormal & (group == name)
         if mine.any():
             keep = normal | mine
-            out.append({"group": name, "auroc": binary_metrics(mine[keep].astype(int), s[keep])["auroc"],
-                        "n_abnormal": int(mine.sum())})
+            out.append(
+                {
+                    "group": name,
+                    "auroc": binary_metrics(mine[keep].astype(int), s[keep])["auroc"],
+                    "n_abnormal": int(mine.sum()),
+                }
+            )
     return pd.DataFrame(out, columns=["group", "auroc", "n_abnormal"])
 
 
@@ -216,10 +228,16 @@ def run_metrics(labels: pd.DataFrame, scores: pd.DataFrame) -> dict[str, pd.Data
         evaluated = join_scores(labels, run)
         key = {"model": model, "seed": seed}
         y = (evaluated["label"] == ABNORMAL).to_numpy(int)
-        overall.append({**key, **binary_metrics(y, evaluated["score"].to_numpy(float)),
-                        "n_normal": int((y == 0).sum()), "n_abnormal": int(y.sum()),
-                        "n_ignore": evaluated.attrs["dropped"]["ignore"],
-                        "n_unscored": evaluated.attrs["dropped"]["unscored"]})
+        overall.append(
+            {
+                **key,
+                **binary_metrics(y, evaluated["score"].to_numpy(float)),
+                "n_normal": int((y == 0).sum()),
+                "n_abnormal": int(y.sum()),
+                "n_ignore": evaluated.attrs["dropped"]["ignore"],
+                "n_unscored": evaluated.attrs["dropped"]["unscored"],
+            }
+        )
         by_class.append(per_class_auroc(evaluated).assign(**key))
         by_intensity.append(per_intensity_auroc(evaluated).assign(**key))
     if not overall:

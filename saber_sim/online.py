@@ -24,6 +24,7 @@ pickled env function: build the detector inside it (``lambda: AnomalyScoreWrappe
 load_detector(path))``), pass ``detector`` a zero-argument factory, or capture a picklable
 detector.
 """
+
 from __future__ import annotations
 
 from collections.abc import Callable
@@ -113,7 +114,12 @@ class AnomalyScoreWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         score_ego: bool = True,
     ) -> None:
         gym.utils.RecordConstructorArgs.__init__(
-            self, detector=detector, threshold=threshold, prefix=prefix, sensor_range=sensor_range, block=block,
+            self,
+            detector=detector,
+            threshold=threshold,
+            prefix=prefix,
+            sensor_range=sensor_range,
+            block=block,
             score_ego=score_ego,
         )
         gym.Wrapper.__init__(self, env)
@@ -142,8 +148,13 @@ class AnomalyScoreWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         geometry = getattr(env, "geometry", None)
         self.dt = 1.0 / env.config["policy_frequency"]
         self.recorder = Recorder(
-            env.road, geometry if isinstance(geometry, RoadGeometry) else None, self.dt, 0, self.block,
-            select=self._sensed, ids=StableIds(),
+            env.road,
+            geometry if isinstance(geometry, RoadGeometry) else None,
+            self.dt,
+            0,
+            self.block,
+            select=self._sensed,
+            ids=StableIds(),
         )
         self.tracks = {}
         self.scorer = window_scorer(self.detector)
@@ -181,8 +192,9 @@ class AnomalyScoreWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     def _add(self, info: dict[str, Any]) -> dict[str, Any]:
         clash = [k for k in self.keys.values() if k in info]
         if clash:
-            raise KeyError(f"info already has {clash}; AnomalyScoreWrapper never overwrites keys: "
-                           "give it another prefix")
+            raise KeyError(
+                f"info already has {clash}; AnomalyScoreWrapper never overwrites keys: give it another prefix"
+            )
         info.update({self.keys[k]: v for k, v in self._observe().items()})
         return info
 

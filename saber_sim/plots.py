@@ -3,6 +3,7 @@
 Every function writes its file atomically through matplotlib's Agg canvas and returns the path;
 the road and label-colour drawing is shared with :mod:`saber_sim.render`.
 """
+
 from __future__ import annotations
 
 import os
@@ -49,11 +50,19 @@ def plot_roc(curves: dict[str, tuple[np.ndarray, np.ndarray, float]], out_path: 
     for name, (fpr, tpr, auroc) in curves.items():
         fpr, tpr = np.asarray(fpr, float), np.asarray(tpr, float)
         if fpr.shape != tpr.shape or fpr.ndim != 1:
-            raise ValueError(f"curve {name!r}: fpr and tpr must be 1-D of equal length, got {fpr.shape} and {tpr.shape}")
+            raise ValueError(
+                f"curve {name!r}: fpr and tpr must be 1-D of equal length, got {fpr.shape} and {tpr.shape}"
+            )
         ax.plot(fpr, tpr, linewidth=1.8, label=f"{name} (AUROC {auroc:.3f})")
     ax.plot([0, 1], [0, 1], color="grey", linestyle="--", linewidth=1.0, label="chance")
-    ax.set(xlim=(0, 1), ylim=(0, 1.005), xlabel="false positive rate", ylabel="true positive rate",
-           title="ROC curves of tested methods", aspect="equal")
+    ax.set(
+        xlim=(0, 1),
+        ylim=(0, 1.005),
+        xlabel="false positive rate",
+        ylabel="true positive rate",
+        title="ROC curves of tested methods",
+        aspect="equal",
+    )
     ax.grid(alpha=0.3)
     ax.legend(loc="lower right", fontsize=9)
     fig.tight_layout()
@@ -104,8 +113,12 @@ def plot_episode_scores(
         limits.append(threshold)
     lo, hi = float(min(limits)), float(max(limits))
     pad = 0.05 * (hi - lo) if hi > lo else 1.0
-    ax.set(xlim=(float(frames["time_s"].min()), float(frames["time_s"].max())), ylim=(lo - pad, hi + pad),
-           xlabel="time [s]", ylabel="anomaly score")
+    ax.set(
+        xlim=(float(frames["time_s"].min()), float(frames["time_s"].max())),
+        ylim=(lo - pad, hi + pad),
+        xlabel="time [s]",
+        ylabel="anomaly score",
+    )
     ax.grid(alpha=0.3)
     legend_above(road_ax, handles)
     return save_figure(fig, out_path)
@@ -131,8 +144,15 @@ def plot_latent(latents: np.ndarray, is_abnormal: np.ndarray, out_path: str | os
     fig = new_figure(6.0, 5.5)
     ax = fig.add_subplot()
     for name, mask in (("normal", ~abnormal), ("abnormal", abnormal)):
-        ax.scatter(z[mask, 0], z[mask, 1], s=6, alpha=0.6, linewidths=0, color=LATENT_COLOURS[name],
-                   label=f"{name} ({int(mask.sum())})")
+        ax.scatter(
+            z[mask, 0],
+            z[mask, 1],
+            s=6,
+            alpha=0.6,
+            linewidths=0,
+            color=LATENT_COLOURS[name],
+            label=f"{name} ({int(mask.sum())})",
+        )
     ax.set(xlabel=axis[0], ylabel=axis[1], title=title)
     ax.legend(loc="best", fontsize=9, markerscale=2)
     fig.tight_layout()

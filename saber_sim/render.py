@@ -5,6 +5,7 @@ on screen, so the y axis is drawn inverted and the eastbound carriageway (y > 0)
 the divider, as on highway-env's screen. Figures use matplotlib's Agg canvas directly (no
 pyplot, no window). The drawing helpers here are shared with :mod:`saber_sim.plots`.
 """
+
 from __future__ import annotations
 
 import os
@@ -79,7 +80,9 @@ def check_suffix(out_path: str | os.PathLike, allowed: Iterable[str]) -> str:
     allowed = tuple(allowed)
     suffix = Path(out_path).suffix.lower()
     if suffix not in allowed:
-        raise ValueError(f"unsupported output suffix {suffix or '(none)'!r} for {out_path}; use one of {', '.join(allowed)}")
+        raise ValueError(
+            f"unsupported output suffix {suffix or '(none)'!r} for {out_path}; use one of {', '.join(allowed)}"
+        )
     return suffix
 
 
@@ -179,8 +182,15 @@ def draw_flow_arrows(ax: Axes, geometry: RoadGeometry, x_range: tuple[float, flo
         tail, head = (centre - length / 2, centre + length / 2)[::direction]
         for lane in range(geometry.lanes_per_direction):
             y = geometry.lane_centre_y(direction, lane)
-            arrows.append(ax.annotate("", xy=(head, y), xytext=(tail, y), zorder=1,
-                                      arrowprops={"arrowstyle": "-|>", "color": "white", "alpha": 0.6, "lw": 1.5}))
+            arrows.append(
+                ax.annotate(
+                    "",
+                    xy=(head, y),
+                    xytext=(tail, y),
+                    zorder=1,
+                    arrowprops={"arrowstyle": "-|>", "color": "white", "alpha": 0.6, "lw": 1.5},
+                )
+            )
     return arrows
 
 
@@ -216,21 +226,34 @@ def draw_vehicles(ax: Axes, rows: pd.DataFrame) -> Artist:
     fwd = np.column_stack([np.cos(h), np.sin(h)]) * (VEHICLE_LENGTH / 2)
     side = np.column_stack([-np.sin(h), np.cos(h)]) * (VEHICLE_WIDTH / 2)
     corners = np.stack([c + fwd + side, c + fwd - side, c - fwd - side, c - fwd + side], axis=1)
-    return ax.add_collection(PolyCollection(corners, facecolors=label_colours(rows["label"].to_numpy()),
-                                            edgecolors="black", linewidths=0.8, zorder=3))
+    return ax.add_collection(
+        PolyCollection(
+            corners, facecolors=label_colours(rows["label"].to_numpy()), edgecolors="black", linewidths=0.8, zorder=3
+        )
+    )
 
 
 def label_handles(labels: Iterable[int]) -> list[Patch]:
     """Legend entries for the label codes present in `labels`, in the order normal, ignore, abnormal."""
     present = set(int(v) for v in labels)
-    return [Patch(facecolor=LABEL_COLOURS[v], edgecolor="black", label=LABEL_NAMES[v])
-            for v in (NORMAL, IGNORE, ABNORMAL) if v in present]
+    return [
+        Patch(facecolor=LABEL_COLOURS[v], edgecolor="black", label=LABEL_NAMES[v])
+        for v in (NORMAL, IGNORE, ABNORMAL)
+        if v in present
+    ]
 
 
 def legend_above(ax: Axes, handles: list) -> None:
     """A one-row legend above the top-right corner of `ax`."""
-    ax.legend(handles=handles, loc="lower right", bbox_to_anchor=(1.0, 1.0), ncol=len(handles),
-              frameon=False, fontsize=9, borderaxespad=0.2)
+    ax.legend(
+        handles=handles,
+        loc="lower right",
+        bbox_to_anchor=(1.0, 1.0),
+        ncol=len(handles),
+        frameon=False,
+        fontsize=9,
+        borderaxespad=0.2,
+    )
 
 
 def episode_title(rows: pd.DataFrame) -> str:
@@ -283,8 +306,9 @@ def render_episode(
     return write_atomic(out_path, lambda tmp: _write_gif(rows, geometry, tmp, fps, window, title))
 
 
-def _write_gif(rows: pd.DataFrame, geometry: RoadGeometry, path: Path, fps: float, window: float | None,
-               title: str) -> None:
+def _write_gif(
+    rows: pd.DataFrame, geometry: RoadGeometry, path: Path, fps: float, window: float | None, title: str
+) -> None:
     """One frame per step, the x-range following the vehicles at constant width.
 
     The last frame (full trails, every label colour) is drawn first to fix one palette for all
@@ -305,15 +329,19 @@ def _write_gif(rows: pd.DataFrame, geometry: RoadGeometry, path: Path, fps: floa
             artist.remove()
         x_range = centred_range(centre, width)
         ax.set_xlim(*x_range)
-        moving[:] = [*draw_flow_arrows(ax, geometry, x_range), *draw_trails(ax, rows[rows["t"] <= t]),
-                     draw_vehicles(ax, frame_rows)]
+        moving[:] = [
+            *draw_flow_arrows(ax, geometry, x_range),
+            *draw_trails(ax, rows[rows["t"] <= t]),
+            draw_vehicles(ax, frame_rows),
+        ]
         ax.set_title(f"{title}   t = {t} ({frame_rows['time_s'].iloc[0]:.1f} s)", loc="left", fontsize=10)
         fig.canvas.draw()
         return Image.fromarray(np.asarray(fig.canvas.buffer_rgba())[..., :3])
 
     per_step = list(rows.groupby("t", sort=True))
     palette = frame(*per_step[-1], float(centres[-1])).quantize(colors=256, method=Image.Quantize.MEDIANCUT)
-    frames = [frame(t, r, float(c)).quantize(palette=palette, dither=Image.Dither.NONE)
-              for (t, r), c in zip(per_step, centres)]
-    frames[0].save(path, format="GIF", save_all=True, append_images=frames[1:],
-                   duration=round(1000 / fps), loop=0)
+    frames = [
+        frame(t, r, float(c)).quantize(palette=palette, dither=Image.Dither.NONE)
+        for (t, r), c in zip(per_step, centres)
+    ]
+    frames[0].save(path, format="GIF", save_all=True, append_images=frames[1:], duration=round(1000 / fps), loop=0)

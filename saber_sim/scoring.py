@@ -1,4 +1,5 @@
 """Score a dataset table with a detector: per-vehicle and frame score tables (offline or causal)."""
+
 from __future__ import annotations
 
 import pandas as pd
@@ -7,8 +8,9 @@ from saber_sim.features import FrameTensors, frame_scores, frame_tensors, vehicl
 from saber_sim.models.base import Detector
 
 
-def score_table(detector: Detector, table: pd.DataFrame, dt: float, causal: bool = False,
-                n_slots: int | None = None) -> tuple[pd.DataFrame, pd.DataFrame]:
+def score_table(
+    detector: Detector, table: pd.DataFrame, dt: float, causal: bool = False, n_slots: int | None = None
+) -> tuple[pd.DataFrame, pd.DataFrame]:
     """``(frames, vehicles)``: ``episode_id, t, score`` per frame (AS_t) and ``episode_id, t, vehicle_id, score``.
 
     ``causal`` scores step t from the window ending at t (the online score); otherwise the
@@ -23,4 +25,3 @@ def score_frames(detector: Detector, frames: FrameTensors, causal: bool = False)
     frame = pd.DataFrame({"episode_id": frames.episode_id, "t": frames.t, "score": frame_scores(per_vehicle)})
     vehicles = vehicle_score_table(frames, per_vehicle).drop(columns="label")
     return frame, vehicles
-

@@ -9,6 +9,7 @@ detector, unchanged, and reports the paper's metrics: AUROC, AUPR-Abnormal, AUPR
 FPR@95%TPR and AUROC per intensity bin. Further report sections (closed-loop figures, for
 instance) plug in through :data:`REPORT_SECTIONS`.
 """
+
 from __future__ import annotations
 
 import importlib
@@ -26,9 +27,9 @@ from envs.layouts import LAYOUTS
 from envs.road import RoadGeometry
 from policies.behaviour import REGISTRY, Behaviour, register
 from policies.driver import DriverDistribution
+from saber_sim.atomic import write_text
 from saber_sim.data.generator import generate_tables
 from saber_sim.data.presets import Preset, customise
-from saber_sim.atomic import write_text
 from saber_sim.evaluation import plain, write_parquet
 from saber_sim.metrics import INTENSITY_BINS, frame_table, run_metrics, table1, table3, to_markdown
 from saber_sim.models import detector_from_checkpoint
@@ -60,25 +61,33 @@ def load_behaviour(spec: str) -> type[Behaviour]:
         module = importlib.import_module(module_name)
     except ModuleNotFoundError as err:
         if err.name is not None and (module_name == err.name or module_name.startswith(err.name + ".")):
-            raise ValueError(f"{spec}: cannot import module {module_name!r} ({err}); install it or add its "
-                             "folder to PYTHONPATH") from None
+            raise ValueError(
+                f"{spec}: cannot import module {module_name!r} ({err}); install it or add its folder to PYTHONPATH"
+            ) from None
         raise ValueError(f"{spec}: importing {module_name!r} failed ({err}); install what it imports") from None
     except Exception as err:  # the plug-in's own code failed on import
-        raise ValueError(f"{spec}: importing {module_name!r} raised {type(err).__name__}: {err}; "
-                         "fix the module") from None
+        raise ValueError(
+            f"{spec}: importing {module_name!r} raised {type(err).__name__}: {err}; fix the module"
+        ) from None
     obj = module
     for part in attr.split("."):
         if not hasattr(obj, part):
-            found = sorted(k for k, v in vars(module).items()
-                           if isinstance(v, type) and issubclass(v, Behaviour) and v.__module__ == module.__name__)
-            raise ValueError(f"{spec}: module {module_name!r} has no attribute {attr!r}; "
-                             f"behaviour classes defined there: {found or 'none'}")
+            found = sorted(
+                k
+                for k, v in vars(module).items()
+                if isinstance(v, type) and issubclass(v, Behaviour) and v.__module__ == module.__name__
+            )
+            raise ValueError(
+                f"{spec}: module {module_name!r} has no attribute {attr!r}; "
+                f"behaviour classes defined there: {found or 'none'}"
+            )
         obj = getattr(obj, part)
     cls = _validated(spec, obj)
     registered = REGISTRY.get(cls.name)
     if registered is not None and _qualified(registered) != _qualified(cls):
-        raise ValueError(f"{spec}: behaviour name {cls.name!r} is taken by {_qualified(registered)}; "
-                         "give the class another name")
+        raise ValueError(
+            f"{spec}: behaviour name {cls.name!r} is taken by {_qualified(registered)}; give the class another name"
+        )
     return register(cls)
 
 
@@ -92,21 +101,32 @@ def _validated(spec: str, obj) -> type[Behaviour]:
         raise ValueError(f"{spec}: {obj!r} is not a Behaviour subclass; subclass policies.behaviour.Behaviour")
     name = obj.name
     if not isinstance(name, str) or not SNAKE_CASE.fullmatch(name) or name == "normal":
-        raise ValueError(f"{spec}: name must be a snake_case string other than 'normal', got {name!r}; "
-                         f"set e.g. name = {re.sub(r'(?<!^)(?=[A-Z])', '_', obj.__name__).lower()!r}")
+        raise ValueError(
+            f"{spec}: name must be a snake_case string other than 'normal', got {name!r}; "
+            f"set e.g. name = {re.sub(r'(?<!^)(?=[A-Z])', '_', obj.__name__).lower()!r}"
+        )
     if obj.control is Behaviour.control:
-        raise ValueError(f"{spec}: {obj.__name__} does not implement control(driver); return "
-                         "{'steering': rad, 'acceleration': m/s2} (or None to drive normally)")
+        raise ValueError(
+            f"{spec}: {obj.__name__} does not implement control(driver); return "
+            "{'steering': rad, 'acceleration': m/s2} (or None to drive normally)"
+        )
     layouts = obj.layouts
     if not isinstance(layouts, (tuple, list)) or not layouts:
-        raise ValueError(f"{spec}: layouts must be a non-empty tuple of layout names, got {layouts!r}; "
-                         f"e.g. layouts = ('following',), from {sorted(LAYOUTS)}")
+        raise ValueError(
+            f"{spec}: layouts must be a non-empty tuple of layout names, got {layouts!r}; "
+            f"e.g. layouts = ('following',), from {sorted(LAYOUTS)}"
+        )
     bad = [x for x in layouts if x not in LAYOUTS]
     if bad:
         raise ValueError(f"{spec}: unknown layouts {bad}; choose from {sorted(LAYOUTS)}")
     rng = obj.duration_range
-    ok = (isinstance(rng, (tuple, list)) and len(rng) == 2 and all(isinstance(x, (int, float)) for x in rng)
-          and all(math.isfinite(x) for x in rng) and 0 < rng[0] <= rng[1])
+    ok = (
+        isinstance(rng, (tuple, list))
+        and len(rng) == 2
+        and all(isinstance(x, (int, float)) for x in rng)
+        and all(math.isfinite(x) for x in rng)
+        and 0 < rng[0] <= rng[1]
+    )
     if not ok:
         raise ValueError(f"{spec}: duration_range must be (low, high) seconds with 0 < low <= high, got {rng!r}")
     return obj
@@ -150,14 +170,21 @@ def default_normal_episodes(preset: Preset, episodes: int) -> int:
     return max(1, round(episodes * preset.test_normal_episodes / anomalies))
 
 
-def stress_preset(base: Preset, behaviour: str, episodes: int, normal_episodes: int,
-                  intensity: tuple[float, float] | None = None) -> Preset:
+def stress_preset(
+    base: Preset, behaviour: str, episodes: int, normal_episodes: int, intensity: tuple[float, float] | None = None
+) -> Preset:
     """``base`` with only test episodes: ``normal_episodes`` normal, ``episodes`` of ``behaviour``."""
     if episodes < 1 or normal_episodes < 0:
         raise ValueError(f"need episodes >= 1 and normal episodes >= 0, got {episodes} and {normal_episodes}")
-    return customise(base, train_episodes=0, val_episodes=0, test_normal_episodes=normal_episodes,
-                     test_per_class=episodes, behaviours=(behaviour,),
-                     intensity=tuple(intensity) if intensity is not None else None)
+    return customise(
+        base,
+        train_episodes=0,
+        val_episodes=0,
+        test_normal_episodes=normal_episodes,
+        test_per_class=episodes,
+        behaviours=(behaviour,),
+        intensity=tuple(intensity) if intensity is not None else None,
+    )
 
 
 def episode_entropy(seed: int) -> int:
@@ -185,9 +212,16 @@ class StressRun:
 REPORT_SECTIONS: dict[str, Callable[[StressRun], dict]] = {}
 
 
-def stress_test(checkpoint: str | Path, behaviour_spec: str, episodes: int = 50, normal_episodes: int | None = None,
-                seed: int = 0, out: str | Path | None = None, intensity: tuple[float, float] | None = None,
-                progress: bool = False) -> dict:
+def stress_test(
+    checkpoint: str | Path,
+    behaviour_spec: str,
+    episodes: int = 50,
+    normal_episodes: int | None = None,
+    seed: int = 0,
+    out: str | Path | None = None,
+    intensity: tuple[float, float] | None = None,
+    progress: bool = False,
+) -> dict:
     """Score the run at ``checkpoint`` on new episodes of the plug-in ``behaviour_spec``; returns the report.
 
     ``episodes`` anomaly episodes and ``normal_episodes`` normal ones (default:
@@ -225,10 +259,21 @@ def stress_test(checkpoint: str | Path, behaviour_spec: str, episodes: int = 50,
         "checkpoint": str(path),
         **run,
         "trained_on": {k: meta.get(k) for k in ("preset", "preset_name", "preset_version", "seed", "content_hash")},
-        "behaviour": {"spec": behaviour_spec, "name": cls.name, "class": _qualified(cls), "layouts": list(cls.layouts),
-                      "intensity": list(preset.intensity)},
-        "generation": {"seed": seed, "entropy": str(entropy), "anomaly_episodes": episodes, "normal_episodes": normal,
-                       "normal_episodes_default": normal_episodes is None, "config": preset.to_dict()},
+        "behaviour": {
+            "spec": behaviour_spec,
+            "name": cls.name,
+            "class": _qualified(cls),
+            "layouts": list(cls.layouts),
+            "intensity": list(preset.intensity),
+        },
+        "generation": {
+            "seed": seed,
+            "entropy": str(entropy),
+            "anomaly_episodes": episodes,
+            "normal_episodes": normal,
+            "normal_episodes_default": normal_episodes is None,
+            "config": preset.to_dict(),
+        },
         "metrics": {k: overall[k] for k in ("auroc", "aupr_abnormal", "aupr_normal", "fpr95")},
         "frames": {k: overall[f"n_{k}"] for k in ("normal", "abnormal", "ignore", "unscored")},
         "per_intensity": results["intensity"][["group", "auroc", "n_abnormal"]].to_dict("records"),
@@ -250,16 +295,23 @@ def stress_markdown(report: dict) -> str:
     run = {"model": report["model"], "seed": report["seed"]}
     b, g, data = report["behaviour"], report["generation"], report["trained_on"]
     lo, hi = b["intensity"]
-    head = (f"## Stress test: {b['name']} ({b['spec']})\n\n"
-            f"{report['model']} (seed {report['seed']}) trained on {data['preset']} "
-            f"(content {str(data['content_hash'])[:12]}); {g['anomaly_episodes']} {b['name']} + "
-            f"{g['normal_episodes']} normal episodes, seed {g['seed']}, intensity {lo:g}-{hi:g}; frames: "
-            + ", ".join(f"{v} {k}" for k, v in report["frames"].items()) + "\n\n")
+    head = (
+        f"## Stress test: {b['name']} ({b['spec']})\n\n"
+        f"{report['model']} (seed {report['seed']}) trained on {data['preset']} "
+        f"(content {str(data['content_hash'])[:12]}); {g['anomaly_episodes']} {b['name']} + "
+        f"{g['normal_episodes']} normal episodes, seed {g['seed']}, intensity {lo:g}-{hi:g}; frames: "
+        + ", ".join(f"{v} {k}" for k, v in report["frames"].items())
+        + "\n\n"
+    )
     overall = pd.DataFrame([{**run, **{k: _nan(v) for k, v in report["metrics"].items()}}])
     intensity = pd.DataFrame(report["per_intensity"], columns=["group", "auroc", "n_abnormal"]).assign(**run)
     intensity["auroc"] = intensity["auroc"].map(_nan)
-    return (head + to_markdown(table1(overall)) + "\nAUROC per intensity\n\n"
-            + to_markdown(table3(intensity, order=list(INTENSITY_BINS), average=False)))
+    return (
+        head
+        + to_markdown(table1(overall))
+        + "\nAUROC per intensity\n\n"
+        + to_markdown(table3(intensity, order=list(INTENSITY_BINS), average=False))
+    )
 
 
 def _nan(x: float | None) -> float:

@@ -6,6 +6,7 @@ later steps can check the data they score and regenerate matching scenes. While 
 the same file is rewritten atomically after every epoch with the resumable training state
 under ``"training"``; it is marked ``"complete": True`` once training has finished.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -23,8 +24,15 @@ CHECKPOINT = "checkpoint.pt"
 COMPATIBLE = ("preset_name", "preset_version", "dt")
 
 
-def make_detector(name: str, *, epochs: int | None = None, seed: int = 0, device: str = "cpu",
-                  progress: bool = True, **train_overrides: Any) -> Detector:
+def make_detector(
+    name: str,
+    *,
+    epochs: int | None = None,
+    seed: int = 0,
+    device: str = "cpu",
+    progress: bool = True,
+    **train_overrides: Any,
+) -> Detector:
     """A fresh detector by registry name, with training settings for torch models."""
     cls = detector_class(name)
     if not hasattr(cls, "default_train_config"):  # untrained baseline (CVM)
@@ -43,8 +51,18 @@ def load_splits(data: str | Path, splits=("train", "val")) -> dict[str, FrameTen
     return {k: frame_tensors(v, dt) for k, v in read_dataset(data, splits).items()}
 
 
-def train_run(name: str, data: str | Path, out: str | Path, *, seed: int = 0, epochs: int | None = None,
-              device: str = "cpu", resume: bool = False, progress: bool = True, **train_overrides: Any) -> Path:
+def train_run(
+    name: str,
+    data: str | Path,
+    out: str | Path,
+    *,
+    seed: int = 0,
+    epochs: int | None = None,
+    device: str = "cpu",
+    resume: bool = False,
+    progress: bool = True,
+    **train_overrides: Any,
+) -> Path:
     """Train ``name`` on ``data``'s train split (val for early stopping and the threshold); returns the checkpoint."""
     path = Path(out) / CHECKPOINT
     meta = read_meta(data)
@@ -68,11 +86,16 @@ def train_run(name: str, data: str | Path, out: str | Path, *, seed: int = 0, ep
     if not hasattr(det, "training_state"):
         det.fit(splits["train"], splits["val"])
     else:
+
         def save_progress(epoch: int, train_loss: float, val_loss: float | None) -> None:
             det.save(path, **extra, complete=False, training=det.training_state())
 
-        det.fit(splits["train"], splits["val"], on_epoch_end=save_progress,
-                resume=previous["training"] if previous else None)
+        det.fit(
+            splits["train"],
+            splits["val"],
+            on_epoch_end=save_progress,
+            resume=previous["training"] if previous else None,
+        )
         extra["history"] = [list(map(_plain, h)) for h in det.history]
     det.save(path, **extra, complete=True)
     return path

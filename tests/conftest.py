@@ -1,4 +1,5 @@
 """Shared fixtures: one torch thread, one tiny generated dataset per test session, an interrupted fit."""
+
 from __future__ import annotations
 
 import pytest

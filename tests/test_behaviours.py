@@ -5,6 +5,7 @@ Episodes run through the dataset generator (``run_episode``) with a preset whose
 fixed at 3.5 s (the band edges then fall between the 0.2 s recording steps); the acting
 vehicle is ``vehicle_id`` 0, its partner 1. Units: metres, seconds, radians.
 """
+
 from __future__ import annotations
 
 import functools
@@ -35,13 +36,20 @@ READY_SLACK = 10.0  # [s] a behaviour waiting for its situation (Behaviour.ready
 
 def _run(name: str, seed: int, intensity: float, active: float) -> pd.DataFrame:
     total = ONSET + active + (0.0 if get_behaviour(name).until_end else TAIL)
-    preset = customise(get_preset("tiny"), behaviours=(name,), intensity=(intensity, intensity),
-                       behaviour_duration=(active, active), episode_duration=(total, total + READY_SLACK), onset=(ONSET, ONSET),
-                       tail=(TAIL, TAIL), duration_scale=1.0)
+    preset = customise(
+        get_preset("tiny"),
+        behaviours=(name,),
+        intensity=(intensity, intensity),
+        behaviour_duration=(active, active),
+        episode_duration=(total, total + READY_SLACK),
+        onset=(ONSET, ONSET),
+        tail=(TAIL, TAIL),
+        duration_scale=1.0,
+    )
     return run_episode(preset, EpisodeTask(0, "test", name, np.random.SeedSequence(seed)))
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def episode(name: str, seed: int, intensity: float = 0.6, active: float = 5.0) -> pd.DataFrame:
     """One recorded anomaly episode (cached: do not modify the table)."""
     return _run(name, seed, intensity, active)
@@ -114,14 +122,17 @@ def test_labels_mark_only_the_acting_vehicle_around_and_after_onset(name):
         onset = t[np.argmax(a["label"].to_numpy() == IGNORE)] + IGNORE_BEFORE
         assert onset >= ONSET - 1e-9
     end = np.inf if cls.until_end else onset + 5.0
-    expected = np.select([t < onset - IGNORE_BEFORE - 1e-9, t < onset + IGNORE_AFTER - 1e-9, t < end], [0, IGNORE, 1], 0)
+    expected = np.select(
+        [t < onset - IGNORE_BEFORE - 1e-9, t < onset + IGNORE_AFTER - 1e-9, t < end], [0, IGNORE, 1], 0
+    )
     expected[a["crashed"].to_numpy()] = IGNORE
     np.testing.assert_array_equal(a["label"].to_numpy(), expected)
     assert (expected == 1).sum() >= 5
 
 
-@pytest.mark.parametrize("name", ["pushing_aside", "aggressive_reeving", "thwarting", "tailgating",
-                                  "aggressive_overtaking"])
+@pytest.mark.parametrize(
+    "name", ["pushing_aside", "aggressive_reeving", "thwarting", "tailgating", "aggressive_overtaking"]
+)
 def test_the_partner_is_present_while_the_behaviour_acts_on_it(name):
     for seed in range(2):
         df = episode(name, seed)
@@ -166,9 +177,18 @@ def test_wrong_way_crosses_the_divider_and_drives_steadily_against_the_lanes(see
 
 
 def test_wrong_way_brakes_for_oncoming_traffic_ahead_and_ignores_traffic_behind():
-    env = envs.DividedHighwayEnv(config={"duration": 20.0, "scene": {
-        "layout": "opposite_outer", "behaviour": "wrong_way", "intensity": 1.0, "onset": 0.0,
-        "behaviour_duration": 10.0}})
+    env = envs.DividedHighwayEnv(
+        config={
+            "duration": 20.0,
+            "scene": {
+                "layout": "opposite_outer",
+                "behaviour": "wrong_way",
+                "intensity": 1.0,
+                "onset": 0.0,
+                "behaviour_duration": 10.0,
+            },
+        }
+    )
     env.reset(seed=0)
     for _ in range(15):
         env.advance()
@@ -193,7 +213,7 @@ def test_off_road_leaves_beyond_the_outer_edge_and_keeps_going_slowing_down(seed
     assert a.loc[a.index < K_ON - 2, "on_road"].all()
     after = a.loc[a.index >= K_ON]
     off = after.index[~after["on_road"].to_numpy()]
-    assert len(off) and not a.loc[off[0]:, "on_road"].any()  # once off, stays off
+    assert len(off) and not a.loc[off[0] :, "on_road"].any()  # once off, stays off
     assert (a.loc[off, "y"] * sign_of(a) > GEO.paved_half_width).all()  # beyond the outer edge
     assert abs(a["y"].iloc[-1]) > GEO.paved_half_width + 2.0
     speed = after["speed"].to_numpy()
@@ -341,10 +361,17 @@ def _crossing_speed(a):
     return 1.0 / ((lanes.index[lanes != a["lane_from"][K_ON]][0] - K_ON + 1) * DT)
 
 
-@pytest.mark.parametrize("name, measure, whole", [
-    ("skidding", _max_slip, False), ("staggering", _weave, False), ("tailgating", _closeness, True),
-    ("off_road", _beyond_edge, False), ("right_spreading", _spread, False), ("wrong_way", _crossing_speed, False),
-])
+@pytest.mark.parametrize(
+    "name, measure, whole",
+    [
+        ("skidding", _max_slip, False),
+        ("staggering", _weave, False),
+        ("tailgating", _closeness, True),
+        ("off_road", _beyond_edge, False),
+        ("right_spreading", _spread, False),
+        ("wrong_way", _crossing_speed, False),
+    ],
+)
 def test_intensity_one_is_more_severe_than_intensity_0_2(name, measure, whole):
     active = 7.0 if name == "tailgating" else 5.0
     for seed in range(2):

@@ -1,4 +1,5 @@
 """Closed loop: reactive / passive ego rules, the divider, and closed_loop_eval's figures and determinism."""
+
 from __future__ import annotations
 
 import json
@@ -17,8 +18,15 @@ from saber_sim.data.presets import get_preset
 from saber_sim.models.cvm import CVM
 
 pytestmark = pytest.mark.filterwarnings("ignore::UserWarning")
-SUMMARY_KEYS = {"episodes", "detected", "detection_delay", "false_alarms_per_hour", "collision_rate", "min_ttc",
-                "mean_min_ttc"}
+SUMMARY_KEYS = {
+    "episodes",
+    "detected",
+    "detection_delay",
+    "false_alarms_per_hour",
+    "collision_rate",
+    "min_ttc",
+    "mean_min_ttc",
+}
 
 
 def _scene(ego_lane: int, others: list[tuple[tuple[str, str], int, float, float, int]]) -> DividedHighwayEnv:
@@ -26,8 +34,9 @@ def _scene(ego_lane: int, others: list[tuple[tuple[str, str], int, float, float,
 
     ``others``: ``(edge, lane id, x [m], speed [m/s], vid)``; vehicles drive along their lane.
     """
-    env = DividedHighwayEnv(config={"ego": "agent", "action": {"type": "DiscreteMetaAction",
-                                                               "target_speeds": list(TARGET_SPEEDS)}})
+    env = DividedHighwayEnv(
+        config={"ego": "agent", "action": {"type": "DiscreteMetaAction", "target_speeds": list(TARGET_SPEEDS)}}
+    )
     env.reset(seed=0)
     road = env.road
     lane = road.network.get_lane((*EASTBOUND, ego_lane))
@@ -86,8 +95,15 @@ def test_reactive_ego_never_targets_the_other_carriageway():
 
 @pytest.fixture(scope="module")
 def tiny_report():
-    kw = dict(preset=get_preset("tiny"), behaviours=("wrong_way",), episodes_per_class=1, normal_episodes=1,
-              seed=3, background_vehicles=2, threshold=0.5)
+    kw = dict(
+        preset=get_preset("tiny"),
+        behaviours=("wrong_way",),
+        episodes_per_class=1,
+        normal_episodes=1,
+        seed=3,
+        background_vehicles=2,
+        threshold=0.5,
+    )
     return closed_loop_eval(CVM(), **kw), closed_loop_eval(CVM(), **kw)
 
 
@@ -120,8 +136,25 @@ def test_reactive_and_passive_runs_share_their_scenes(tiny_report):
 
 
 def test_cli_closed_loop_cvm(tmp_path, capsys):
-    code = main(["closed-loop", "--model", "cvm", "--preset", "tiny", "--episodes", "1", "--normal-episodes", "0",
-                 "--behaviours", "tailgating", "--background-vehicles", "1", "--out", str(tmp_path)])
+    code = main(
+        [
+            "closed-loop",
+            "--model",
+            "cvm",
+            "--preset",
+            "tiny",
+            "--episodes",
+            "1",
+            "--normal-episodes",
+            "0",
+            "--behaviours",
+            "tailgating",
+            "--background-vehicles",
+            "1",
+            "--out",
+            str(tmp_path),
+        ]
+    )
     assert code == 0
     assert "| tailgating | 1 |" in capsys.readouterr().out
     report = json.loads((tmp_path / "closed_loop.json").read_text())
@@ -140,8 +173,15 @@ def test_stress_section_runs_the_plug_in_closed_loop(monkeypatch):
     preset = stress.stress_preset(get_preset("tiny"), "tailgating", episodes=1, normal_episodes=0)
     detector = CVM()
     detector.threshold_ = 0.5
-    run = stress.StressRun(checkpoint=None, detector=detector, behaviour=get_behaviour("tailgating"),
-                           preset=preset, entropy=stress.episode_entropy(0), episodes=None, scores=None)
+    run = stress.StressRun(
+        checkpoint=None,
+        detector=detector,
+        behaviour=get_behaviour("tailgating"),
+        preset=preset,
+        entropy=stress.episode_entropy(0),
+        episodes=None,
+        scores=None,
+    )
     section = closed_loop_section(run)
     assert list(section["classes"]) == ["tailgating"] and section["classes"]["tailgating"]["passive"]["episodes"] == 1
 
@@ -156,8 +196,26 @@ def test_stress_cli_reports_closed_loop_figures_when_asked(tiny_dataset, tmp_pat
     monkeypatch.setattr(stress, "REPORT_SECTIONS", {})  # keep the opt-in section out of other tests
     run = train_run("cvm", tiny_dataset, tmp_path / "cvm", progress=False)
     out = tmp_path / "stress"
-    assert main(["stress", "--checkpoint", str(run), "--anomaly", "policies.extra_anomalies:SuddenBraking",
-                 "--episodes", "1", "--normal-episodes", "1", "--closed-loop", "--out", str(out), "--no-progress"]) == 0
+    assert (
+        main(
+            [
+                "stress",
+                "--checkpoint",
+                str(run),
+                "--anomaly",
+                "policies.extra_anomalies:SuddenBraking",
+                "--episodes",
+                "1",
+                "--normal-episodes",
+                "1",
+                "--closed-loop",
+                "--out",
+                str(out),
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
     report = json.loads((out / "metrics.json").read_text())
     closed = report["closed_loop"]
     assert set(closed["classes"]) == {"sudden_braking"} and {"reactive", "passive"} <= set(closed["overall"])

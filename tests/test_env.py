@@ -1,4 +1,5 @@
 """The divided-highway scenario: registration, gymnasium API, geometry, normal traffic."""
+
 from __future__ import annotations
 
 import gymnasium as gym
@@ -32,8 +33,18 @@ def test_carriageways_keep_right_and_lane_ids_grow_away_from_divider():
 
 
 def test_vehicle_at_road_end_keeps_its_direction():
-    env = envs.DividedHighwayEnv(config={"duration": 10.0, "scene": {
-        "layout": "following", "behaviour": None, "intensity": 0.0, "onset": 0.0, "behaviour_duration": None}})
+    env = envs.DividedHighwayEnv(
+        config={
+            "duration": 10.0,
+            "scene": {
+                "layout": "following",
+                "behaviour": None,
+                "intensity": 0.0,
+                "onset": 0.0,
+                "behaviour_duration": None,
+            },
+        }
+    )
     env.reset(seed=3)
     for v in env.road.vehicles:  # move everyone close to the end of its carriageway
         lane = env.road.network.get_lane(v.lane_index)
@@ -47,8 +58,12 @@ def test_vehicle_at_road_end_keeps_its_direction():
 
 @pytest.mark.parametrize("layout", sorted(LAYOUTS))
 def test_layouts_spawn_two_drivers_that_drive_without_crashing(layout):
-    env = envs.DividedHighwayEnv(config={"duration": 12.0, "scene": {
-        "layout": layout, "behaviour": None, "intensity": 0.0, "onset": 0.0, "behaviour_duration": None}})
+    env = envs.DividedHighwayEnv(
+        config={
+            "duration": 12.0,
+            "scene": {"layout": layout, "behaviour": None, "intensity": 0.0, "onset": 0.0, "behaviour_duration": None},
+        }
+    )
     geo = RoadGeometry()
     crashes = 0
     for seed in range(3):
@@ -86,5 +101,14 @@ def test_invalid_config_is_a_clear_error():
     with pytest.raises(ValueError, match="lane_width"):
         envs.DividedHighwayEnv(config={"road": {**RoadGeometry().__dict__, "lane_width": 0.0}}).reset(seed=0)
     with pytest.raises(ValueError, match="unknown layout"):
-        envs.DividedHighwayEnv(config={"scene": {"layout": "zigzag", "behaviour": None, "intensity": 0.0,
-                                                 "onset": 0.0, "behaviour_duration": None}}).reset(seed=0)
+        envs.DividedHighwayEnv(
+            config={
+                "scene": {
+                    "layout": "zigzag",
+                    "behaviour": None,
+                    "intensity": 0.0,
+                    "onset": 0.0,
+                    "behaviour_duration": None,
+                }
+            }
+        ).reset(seed=0)

@@ -1,4 +1,5 @@
 """Feature tensors, windows and score aggregation on small hand-made tables."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -25,9 +26,27 @@ def _table(n_steps=20, missing=()):
             if (v, t) in missing:
                 continue
             x = x0 + 5.0 * t
-            rows.append(dict(episode_id=0, t=t, vehicle_id=v, x=x, y=y, vx=25.0, vy=0.0,
-                             front_x=x + 5, front_y=y, front_ok=True, left_x=x + 5, left_y=3.0, left_ok=v == 1,
-                             right_x=x + 5, right_y=7.0, right_ok=v == 0, label=0))
+            rows.append(
+                dict(
+                    episode_id=0,
+                    t=t,
+                    vehicle_id=v,
+                    x=x,
+                    y=y,
+                    vx=25.0,
+                    vy=0.0,
+                    front_x=x + 5,
+                    front_y=y,
+                    front_ok=True,
+                    left_x=x + 5,
+                    left_y=3.0,
+                    left_ok=v == 1,
+                    right_x=x + 5,
+                    right_y=7.0,
+                    right_ok=v == 0,
+                    label=0,
+                )
+            )
     return pd.DataFrame(rows)
 
 

@@ -1,4 +1,5 @@
 """Dataset generation: reproducibility, parallelism, labels, atomic writes and bad input."""
+
 from __future__ import annotations
 
 import json
@@ -13,8 +14,13 @@ from saber_sim.data.io import read_dataset
 from saber_sim.data.presets import MAAD_CLASSES, customise, get_preset
 from saber_sim.data.schema import COLUMNS
 
-SMALL = customise(get_preset("tiny"), train_episodes=3, val_episodes=1, test_normal_episodes=1,
-                  behaviours=("wrong_way", "tailgating", "skidding"))
+SMALL = customise(
+    get_preset("tiny"),
+    train_episodes=3,
+    val_episodes=1,
+    test_normal_episodes=1,
+    behaviours=("wrong_way", "tailgating", "skidding"),
+)
 
 
 def _files(folder):
@@ -36,7 +42,7 @@ def test_tiny_dataset_schema_splits_and_meta(tiny_dataset):
     meta = json.loads((tiny_dataset / "meta.json").read_text())
     assert meta["preset"] == "tiny-v2" and meta["seed"] == 0 and "timestamp" not in json.dumps(meta)
     assert set(meta["files"]) == {"train.parquet", "val.parquet", "test.parquet"}
-    for split, df in tables.items():
+    for _split, df in tables.items():
         assert list(df.columns)[: len(COLUMNS)] == list(COLUMNS)
         assert df.groupby(["episode_id", "t", "vehicle_id"]).size().max() == 1  # one row per vehicle per step
         assert ((df["heading"] > -np.pi) & (df["heading"] <= np.pi)).all()
@@ -48,7 +54,7 @@ def test_tiny_dataset_schema_splits_and_meta(tiny_dataset):
 
 
 def test_normal_splits_are_clean(tiny_dataset):
-    for split, df in read_dataset(tiny_dataset, ("train", "val")).items():
+    for _split, df in read_dataset(tiny_dataset, ("train", "val")).items():
         assert (df["label"] == 0).all() and (df["behavior"] == "normal").all()
         assert not df["crashed"].any() and df["on_road"].all()
         steps = df.groupby("episode_id")["t"].max() + 1
@@ -130,8 +136,11 @@ def test_generating_data_does_not_import_torch(tmp_path):
     import subprocess
     import sys
 
-    code = ("import sys; from saber_sim.cli import main; "
-            f"main(['generate', '--preset', 'tiny', '--train-episodes', '1', '--out', r'{tmp_path / 'ds'}', '--no-progress']); "
-            "assert 'torch' not in sys.modules, 'torch was imported'")
+    code = (
+        "import sys; from saber_sim.cli import main; "
+        "main(['generate', '--preset', 'tiny', '--train-episodes', '1', "
+        f"'--out', r'{tmp_path / 'ds'}', '--no-progress']); "
+        "assert 'torch' not in sys.modules, 'torch was imported'"
+    )
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert res.returncode == 0, res.stderr

@@ -3,6 +3,7 @@
 Default geometry: lanes 4 m wide, a 2 m divider on y = 0, so lane centres are at
 y = 3 (eastbound lane 0), 7 (eastbound lane 1), -3 and -7 (westbound), road 1000 m long.
 """
+
 from __future__ import annotations
 
 import numpy as np

@@ -1,4 +1,5 @@
 """MAAD text interop: export -> load round trip, MAAD's frame, malformed folders."""
+
 from __future__ import annotations
 
 import warnings
@@ -13,7 +14,8 @@ from policies.behaviour import MAAD_CODES, REGISTRY
 from saber_sim.data.generator import generate_tables
 from saber_sim.data.maad import COLUMNS, MAAD_GEOMETRY, export_maad, load_maad
 from saber_sim.data.presets import customise, get_preset
-from saber_sim.data.schema import COLUMNS as SCHEMA, LANE_NODE_COLUMNS
+from saber_sim.data.schema import COLUMNS as SCHEMA
+from saber_sim.data.schema import LANE_NODE_COLUMNS
 
 KEYS = ["episode_id", "t", "vehicle_id"]
 
@@ -61,8 +63,18 @@ def test_round_trip_preserves_positions_labels_and_lane_nodes(generated, exporte
     for split, original in tables.items():
         a, b = _sorted(original), _sorted(back[split])
         assert list(b.columns) == list(SCHEMA)
-        for c in KEYS + ["time_s", "x", "y", "label", "behavior", "on_road", "lane_from", "lane_to", "lane_id",
-                         *LANE_NODE_COLUMNS]:
+        for c in KEYS + [
+            "time_s",
+            "x",
+            "y",
+            "label",
+            "behavior",
+            "on_road",
+            "lane_from",
+            "lane_to",
+            "lane_id",
+            *LANE_NODE_COLUMNS,
+        ]:
             assert (a[c].to_numpy() == b[c].to_numpy()).all(), (split, c)
         later = a.duplicated(["episode_id", "vehicle_id"])  # the generator's first rows hold the simulator's velocity
         np.testing.assert_allclose(b.loc[later, ["vx", "vy"]], a.loc[later, ["vx", "vy"]], atol=1e-9)
@@ -122,8 +134,8 @@ def test_load_maad_frame_defaults(tmp_path):
     # normal_1 and abnormal_1 share a number: scenes are numbered in (split, name) order
     assert tables["train"]["episode_id"].unique().tolist() == [0] and df["episode_id"].unique().tolist() == [1]
     east, west = df[df["vehicle_id"] == 0], df[df["vehicle_id"] == 1]
-    assert (east[["lane_from", "lane_to", "lane_id"]].values.tolist() == [["e0", "e1", 1]] * 4)
-    assert (west[["lane_from", "lane_to", "lane_id"]].values.tolist() == [["w0", "w1", 0]] * 4)
+    assert east[["lane_from", "lane_to", "lane_id"]].values.tolist() == [["e0", "e1", 1]] * 4
+    assert west[["lane_from", "lane_to", "lane_id"]].values.tolist() == [["w0", "w1", 0]] * 4
     np.testing.assert_allclose(east["y"], MAAD_GEOMETRY.lane_centre_y(+1, 1))
     np.testing.assert_allclose(east[["vx", "vy", "speed", "heading"]], [[20.0, 0.0, 20.0, 0.0]] * 4, atol=1e-9)
     np.testing.assert_allclose(west[["vx", "speed", "heading"]], [[-16.0, 16.0, np.pi]] * 4, atol=1e-9)
@@ -159,16 +171,27 @@ GOOD = _scene([(0, 0.0, 0, 1.0, 2.0, 0, -1), (1, 0.2, 0, 2.0, 2.0, 0, -1)])
     [
         ({"train/normal_1.txt": GOOD}, "missing split folders \\['test'\\]"),
         ({"train/normal_1.txt": GOOD, "test/notes.md": "x"}, "notes.md: stray entry"),
-        ({"train/normal_1.txt": GOOD, "test/normal_2.txt": "0\t0.0\t0\t1.0\t2.0\t0\n"}, "normal_2.txt:1: 6 columns; expected 7"),
-        ({"train/normal_1.txt": GOOD, "test/normal_2.txt": GOOD + "2\t0.4\t0\tabc\t2.0\t0\t-1\n"},
-         "normal_2.txt:3: non-numeric value"),
-        ({"train/normal_1.txt": GOOD, "test/abnormal_2.txt": GOOD.replace("\t0\t-1\n", "\t3\t-1\n", 1)},
-         "abnormal_2.txt:1: unknown major label 3; expected 0 normal, 1 abnormal or 2 ignore"),
-        ({"train/normal_1.txt": GOOD, "test/abnormal_2.txt": GOOD.replace("\t0\t-1\n", "\t1\t12\n", 1)},
-         "abnormal_2.txt:1: unknown minor label 12"),
+        (
+            {"train/normal_1.txt": GOOD, "test/normal_2.txt": "0\t0.0\t0\t1.0\t2.0\t0\n"},
+            "normal_2.txt:1: 6 columns; expected 7",
+        ),
+        (
+            {"train/normal_1.txt": GOOD, "test/normal_2.txt": GOOD + "2\t0.4\t0\tabc\t2.0\t0\t-1\n"},
+            "normal_2.txt:3: non-numeric value",
+        ),
+        (
+            {"train/normal_1.txt": GOOD, "test/abnormal_2.txt": GOOD.replace("\t0\t-1\n", "\t3\t-1\n", 1)},
+            "abnormal_2.txt:1: unknown major label 3; expected 0 normal, 1 abnormal or 2 ignore",
+        ),
+        (
+            {"train/normal_1.txt": GOOD, "test/abnormal_2.txt": GOOD.replace("\t0\t-1\n", "\t1\t12\n", 1)},
+            "abnormal_2.txt:1: unknown minor label 12",
+        ),
         ({"train/normal_1.txt": GOOD, "test/normal_2.txt": GOOD + GOOD}, "normal_2.txt:3: a second row"),
-        ({"train/normal_1.txt": GOOD, "test/normal_2.txt": GOOD.replace("0\t0.0\t0\t1.0", "0.5\t0.0\t0\t1.0", 1)},
-         "normal_2.txt:1: non-integer"),
+        (
+            {"train/normal_1.txt": GOOD, "test/normal_2.txt": GOOD.replace("0\t0.0\t0\t1.0", "0.5\t0.0\t0\t1.0", 1)},
+            "normal_2.txt:1: non-integer",
+        ),
         ({"train/normal_1.txt": GOOD, "test/normal_2.txt": ""}, "normal_2.txt: no data lines"),
     ],
 )

@@ -1,4 +1,5 @@
 """MAAD's evaluation protocol against hand-computed cases."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -75,13 +76,19 @@ def _rows(spec: list[tuple[int, int, int, int, str, float]]) -> pd.DataFrame:
 
 
 def test_frame_label_is_max_over_agents_and_ignore_dominates():
-    rows = _rows([
-        (0, 0, 0, 0, "normal", 0.0), (0, 0, 1, 0, "wrong_way", 0.7),  # acting vehicle before onset
-        (0, 1, 0, 0, "normal", 0.0), (0, 1, 1, 2, "wrong_way", 0.7),  # ignore band
-        (0, 2, 0, 0, "normal", 0.0), (0, 2, 1, 1, "wrong_way", 0.7),
-        (1, 0, 0, 1, "off_road", 0.2), (1, 0, 1, 2, "normal", 0.0),  # 2 above 1
-        (1, 1, 1, 0, "normal", 0.0),
-    ])
+    rows = _rows(
+        [
+            (0, 0, 0, 0, "normal", 0.0),
+            (0, 0, 1, 0, "wrong_way", 0.7),  # acting vehicle before onset
+            (0, 1, 0, 0, "normal", 0.0),
+            (0, 1, 1, 2, "wrong_way", 0.7),  # ignore band
+            (0, 2, 0, 0, "normal", 0.0),
+            (0, 2, 1, 1, "wrong_way", 0.7),
+            (1, 0, 0, 1, "off_road", 0.2),
+            (1, 0, 1, 2, "normal", 0.0),  # 2 above 1
+            (1, 1, 1, 0, "normal", 0.0),
+        ]
+    )
     f = frame_table(rows.sample(frac=1.0, random_state=0))  # order does not matter
     assert f[["episode_id", "t"]].values.tolist() == [[0, 0], [0, 1], [0, 2], [1, 0], [1, 1]]
     assert f["label"].tolist() == [0, 2, 1, 2, 0]
@@ -96,14 +103,22 @@ def test_frame_table_rejects_unknown_labels():
 
 def _frames(labels, behaviours, intensities=None) -> pd.DataFrame:
     n = len(labels)
-    return pd.DataFrame({"episode_id": np.arange(n) // 4, "t": np.arange(n) % 4, "label": labels,
-                         "behavior": behaviours, "intensity": intensities if intensities is not None else [0.0] * n})
+    return pd.DataFrame(
+        {
+            "episode_id": np.arange(n) // 4,
+            "t": np.arange(n) % 4,
+            "label": labels,
+            "behavior": behaviours,
+            "intensity": intensities if intensities is not None else [0.0] * n,
+        }
+    )
 
 
 def test_join_drops_ignore_and_unscored_frames():
     frames = _frames([0, 2, 1, 0, 0, 1], ["normal", "a", "a", "a", "normal", "normal"])
-    scores = pd.DataFrame({"episode_id": [0, 0, 0, 0, 1], "t": [0, 1, 2, 3, 0],
-                           "score": [0.1, 9.0, 0.8, np.nan, 0.3]})  # frame (1, 1) has no score row
+    scores = pd.DataFrame(
+        {"episode_id": [0, 0, 0, 0, 1], "t": [0, 1, 2, 3, 0], "score": [0.1, 9.0, 0.8, np.nan, 0.3]}
+    )  # frame (1, 1) has no score row
     e = join_scores(frames, scores)
     assert e[["episode_id", "t"]].values.tolist() == [[0, 0], [0, 2], [1, 0]]
     assert e["score"].tolist() == [0.1, 0.8, 0.3]
@@ -120,12 +135,14 @@ def test_join_rejects_scores_of_other_frames_and_duplicates():
 
 def _evaluated() -> pd.DataFrame:
     """Normal frames (from several episodes, one an anomaly episode before onset) and two classes."""
-    return pd.DataFrame({
-        "label": [0, 0, 0, 0, 1, 1, 1],
-        "behavior": ["normal", "normal", "wrong_way", "off_road", "wrong_way", "wrong_way", "off_road"],
-        "intensity": [0.0, 0.0, 0.9, 0.3, 0.9, 0.9, 0.3],
-        "score": [0.1, 0.2, 0.3, 0.4, 0.35, 0.5, 0.05],
-    })
+    return pd.DataFrame(
+        {
+            "label": [0, 0, 0, 0, 1, 1, 1],
+            "behavior": ["normal", "normal", "wrong_way", "off_road", "wrong_way", "wrong_way", "off_road"],
+            "intensity": [0.0, 0.0, 0.9, 0.3, 0.9, 0.9, 0.3],
+            "score": [0.1, 0.2, 0.3, 0.4, 0.35, 0.5, 0.05],
+        }
+    )
 
 
 def test_per_class_auroc_is_against_all_normal_frames():
@@ -139,7 +156,13 @@ def test_per_class_auroc_is_against_all_normal_frames():
 
 def test_intensity_bins_and_per_intensity_auroc():
     assert intensity_bin(np.array([0.0, 0.49, 0.5, 0.79, 0.8, 1.0])).tolist() == [
-        "mild", "mild", "moderate", "moderate", "severe", "severe"]
+        "mild",
+        "mild",
+        "moderate",
+        "moderate",
+        "severe",
+        "severe",
+    ]
     with pytest.raises(ValueError, match="\\[0, 1\\]"):
         intensity_bin(np.array([1.2]))
     out = per_intensity_auroc(_evaluated())
@@ -180,7 +203,9 @@ def test_run_metrics_tables_and_markdown():
     assert overall[["model", "seed"]].values.tolist() == [["A", 0], ["A", 1], ["B", 0]]
     assert (overall["n_ignore"] == 2).all() and (overall["n_abnormal"] == 6).all()
     first = join_scores(labels, scores[(scores.model == "A") & (scores.seed == 0)])
-    assert overall.loc[0, "auroc"] == pytest.approx(binary_metrics((first["label"] == 1).to_numpy(int), first["score"])["auroc"])
+    assert overall.loc[0, "auroc"] == pytest.approx(
+        binary_metrics((first["label"] == 1).to_numpy(int), first["score"])["auroc"]
+    )
 
     t1 = table1(overall)
     assert list(t1.index) == ["A", "B"]

@@ -1,4 +1,5 @@
 """SABeR family, RAE-Recon and the TorchDetector machinery: masks, Koopman, training, persistence."""
+
 from __future__ import annotations
 
 from dataclasses import replace
@@ -48,7 +49,12 @@ def _table(n_episodes: int = 3, steps: int = 22, vehicles: int = 2, late: int = 
     df["front_x"], df["front_y"], df["front_ok"] = df["x"] + 5.0, df["y"], True
     df["left_x"], df["left_y"], df["left_ok"] = df["x"] + 5.0, df["y"] - 4.0, ~left_lane
     df["right_x"], df["right_y"], df["right_ok"] = df["x"] + 5.0, df["y"] + 4.0, left_lane
-    df["time_s"], df["speed"], df["on_road"], df["behavior"] = df["t"] * DT, np.hypot(df["vx"], df["vy"]), True, "normal"
+    df["time_s"], df["speed"], df["on_road"], df["behavior"] = (
+        df["t"] * DT,
+        np.hypot(df["vx"], df["vy"]),
+        True,
+        "normal",
+    )
     return conform(df)
 
 
@@ -63,8 +69,15 @@ def _batch(frames: FrameTensors, n: int = 8) -> WindowBatch:
 def _tiny(name: str, **train) -> TorchDetector:
     """A small, fast instance of a registered torch detector."""
     cls = detector_class(name)
-    sizes = dict(hidden_size=8, latent_size=4) if name == "rae-recon" else dict(embed_size=8, latent_size=3, attention_size=16)
-    return cls(cls.Config(**sizes), train={"epochs": 2, "batch_size": 16, "lr": 1e-3, "patience": None, "progress": False, **train})
+    sizes = (
+        dict(hidden_size=8, latent_size=4)
+        if name == "rae-recon"
+        else dict(embed_size=8, latent_size=3, attention_size=16)
+    )
+    return cls(
+        cls.Config(**sizes),
+        train={"epochs": 2, "batch_size": 16, "lr": 1e-3, "patience": None, "progress": False, **train},
+    )
 
 
 def _changed(a: np.ndarray, b: np.ndarray) -> bool:
@@ -88,7 +101,7 @@ def test_errors_shape_and_nan_pattern(name):
     assert np.isnan(e[~present]).all()
     first = name != "rae-recon"  # prediction models have no score at a window's step 0
     assert np.isnan(e[:, 0]).all() == first
-    assert np.isfinite(e[:, int(first):][present[:, int(first):]]).all()
+    assert np.isfinite(e[:, int(first) :][present[:, int(first) :]]).all()
     assert (e[np.isfinite(e)] >= 0).all()
 
 

@@ -1,4 +1,5 @@
 """STGAE / STGAE-KDE: adjacency, loss, shapes, a training step, optimiser and schedule, KDE scoring, persistence."""
+
 from __future__ import annotations
 
 import math
@@ -191,11 +192,22 @@ def test_stgae_trains_with_maads_sgd_and_steplr_others_keep_adam():
     assert type(cfg.make_optimizer(params)) is torch.optim.SGD
     assert TrainConfig(optimizer="sgd", momentum=0.9).make_optimizer(params).defaults["momentum"] == 0.9
     base = TrainConfig()
-    assert type(base.make_optimizer(params)) is torch.optim.Adam and base.make_scheduler(base.make_optimizer(params)) is None
+    assert (
+        type(base.make_optimizer(params)) is torch.optim.Adam
+        and base.make_scheduler(base.make_optimizer(params)) is None
+    )
 
 
-@pytest.mark.parametrize("bad", [{"optimizer": "rmsprop"}, {"momentum": 0.9}, {"optimizer": "sgd", "momentum": -0.1},
-                                 {"lr_step": 0}, {"lr_gamma": 0.0}])
+@pytest.mark.parametrize(
+    "bad",
+    [
+        {"optimizer": "rmsprop"},
+        {"momentum": 0.9},
+        {"optimizer": "sgd", "momentum": -0.1},
+        {"lr_step": 0},
+        {"lr_gamma": 0.0},
+    ],
+)
 def test_invalid_optimiser_settings_rejected(bad):
     with pytest.raises(ValueError):
         TrainConfig(**bad)
@@ -204,7 +216,9 @@ def test_invalid_optimiser_settings_rejected(bad):
 def _next_lrs(det, frames, **fit) -> list[float]:
     """Fit, recording after every epoch the learning rate the next epoch will use."""
     lrs = []
-    det.fit(frames, on_epoch_end=lambda *_: lrs.append(det.training_state()["optimizer"]["param_groups"][0]["lr"]), **fit)
+    det.fit(
+        frames, on_epoch_end=lambda *_: lrs.append(det.training_state()["optimizer"]["param_groups"][0]["lr"]), **fit
+    )
     return lrs
 
 
@@ -316,7 +330,7 @@ def test_kde_scores_an_abrupt_lateral_jump_higher_and_locally(stgae_kde):
     jump = stgae_kde.score_vehicles(_frames(n_episodes=1, seed=1, jump_at=15))
     assert jump[15, 0] > np.nanmax(normal)
     # the same episode but for one displacement: the code at step t sees steps t-1..t+1 only
-    far = np.r_[0:14, 17:len(normal)]
+    far = np.r_[0:14, 17 : len(normal)]
     np.testing.assert_allclose(jump[far], normal[far], rtol=1e-6)
 
 

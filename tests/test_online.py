@@ -1,4 +1,5 @@
 """AnomalyScoreWrapper: gymnasium API, info keys, online = causal offline scores, traffic churn, vector envs."""
+
 from __future__ import annotations
 
 import functools
@@ -30,18 +31,21 @@ PER_VEHICLE = ("X", "C", "L", "L_mask", "present", "label", "vehicle_id")  # Fra
 pytestmark = pytest.mark.filterwarnings("ignore::UserWarning")
 
 
-def _wrapped(config: dict | None = None, detector=None, env_id: str = envs.ENV_ID, threshold: float = 1.0,
-             **kw) -> AnomalyScoreWrapper:
+def _wrapped(
+    config: dict | None = None, detector=None, env_id: str = envs.ENV_ID, threshold: float = 1.0, **kw
+) -> AnomalyScoreWrapper:
     return AnomalyScoreWrapper(gym.make(env_id, config=config or {}), detector or CVM(), threshold=threshold, **kw)
 
 
 def _select_like(wrapper: AnomalyScoreWrapper):
     """The wrapper's vehicle selection, rebuilt independently (all vehicles, or those within its sensor range)."""
+
     def select(vehicles):
         if wrapper.sensor_range is None:
             return list(vehicles)
         ego = wrapper.unwrapped.vehicle.position
         return [v for v in vehicles if np.linalg.norm(v.position - ego) <= wrapper.sensor_range]
+
     return select
 
 
@@ -140,8 +144,11 @@ def test_reset_clears_state_and_runs_repeat():
 @pytest.mark.parametrize("name", list(DETECTORS))
 @pytest.mark.parametrize(
     "env_id, config, sensor_range",
-    [(envs.ENV_ID, TRAFFIC, None), (envs.ENV_ID, SHORT, 40.0),
-     ("highway-v0", {"vehicles_count": 8, "duration": 25}, None)],
+    [
+        (envs.ENV_ID, TRAFFIC, None),
+        (envs.ENV_ID, SHORT, 40.0),
+        ("highway-v0", {"vehicles_count": 8, "duration": 25}, None),
+    ],
     ids=["saber", "saber-leaving-sensor", "highway-v0"],
 )
 def test_online_scores_equal_causal_offline_scores(name, env_id, config, sensor_range):
@@ -175,8 +182,17 @@ def test_step_scorer_equals_window_errors_through_churn(name):
     present[28:31, 4] = False  # leaves and returns
     X = np.concatenate([C[:1] * 0, np.diff(C, axis=0)]).astype(np.float32)
     L, L_mask = rng.normal(0, 4, (F, N, 3, 2)).astype(np.float32), rng.random((F, N, 3)) > 0.3
-    frames = FrameTensors(X, C, L, L_mask, present, np.zeros((F, N), np.int8), np.zeros(F, np.int64), np.arange(F),
-                          np.tile(np.arange(N), (F, 1)))
+    frames = FrameTensors(
+        X,
+        C,
+        L,
+        L_mask,
+        present,
+        np.zeros((F, N), np.int8),
+        np.zeros(F, np.int64),
+        np.arange(F),
+        np.tile(np.arange(N), (F, 1)),
+    )
     scorer = det.step_scorer()
     for t in [*range(WINDOW - 1, 35), *range(36, F)]:  # a skipped step must not reuse the cache
         full = present[t - WINDOW + 1 : t + 1].all(axis=0)
@@ -194,7 +210,7 @@ def test_vehicles_appearing_and_leaving_keep_memory_bounded():
     ids_of = {}  # vehicle object -> id: ids are stable
     seen, returned = set(env.tracks), set()
     blinded = False
-    for step in range(1, 100):
+    for _step in range(1, 100):
         blind = not blinded and len(env.tracks) > 1  # one blind step: only the ego stays in range
         blinded |= blind
         env.sensor_range = 1e-3 if blind else 40.0
@@ -286,8 +302,12 @@ def test_score_ego_false_leaves_the_controlled_vehicle_out():
     from saber_sim.models.cvm import CVM
     from saber_sim.online import AnomalyScoreWrapper
 
-    env = AnomalyScoreWrapper(gym.make(envs.ENV_ID, config={"ego": "agent", "background_vehicles": 2}).unwrapped,
-                              CVM(), threshold=1.0, score_ego=False)
+    env = AnomalyScoreWrapper(
+        gym.make(envs.ENV_ID, config={"ego": "agent", "background_vehicles": 2}).unwrapped,
+        CVM(),
+        threshold=1.0,
+        score_ego=False,
+    )
     env.reset(seed=0)
     ego = env.unwrapped.vehicle
     for _ in range(16):

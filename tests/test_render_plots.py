@@ -1,4 +1,5 @@
 """Episode rendering (PNG, GIF) and the paper's plots, on a small hand-built table."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -29,12 +30,25 @@ def _table(abnormal_direction: int = +1, anomaly: bool = True) -> pd.DataFrame:
         label = np.full(STEPS, NORMAL)
         if vid == 1 and anomaly:
             label[10:15], label[15:] = IGNORE, ABNORMAL
-        parts.append(pd.DataFrame({
-            "episode_id": 7, "t": t, "time_s": t * DT, "vehicle_id": vid, "x": x, "y": y,
-            "vx": direction * SPEED, "vy": 0.0, "heading": 0.0 if direction > 0 else np.pi, "speed": SPEED,
-            "label": label, "behavior": "wrong_way" if vid == 1 and anomaly else "normal",
-            "intensity": 0.5 if vid == 1 and anomaly else 0.0,
-        }))
+        parts.append(
+            pd.DataFrame(
+                {
+                    "episode_id": 7,
+                    "t": t,
+                    "time_s": t * DT,
+                    "vehicle_id": vid,
+                    "x": x,
+                    "y": y,
+                    "vx": direction * SPEED,
+                    "vy": 0.0,
+                    "heading": 0.0 if direction > 0 else np.pi,
+                    "speed": SPEED,
+                    "label": label,
+                    "behavior": "wrong_way" if vid == 1 and anomaly else "normal",
+                    "intensity": 0.5 if vid == 1 and anomaly else 0.0,
+                }
+            )
+        )
     df = pd.concat(parts, ignore_index=True)
     for col, dtype in COLUMNS.items():
         if col not in df:
@@ -94,7 +108,7 @@ def test_bad_episode_or_suffix_is_a_value_error(tmp_path):
 def test_plots_write_images(tmp_path):
     table = _table()
     fpr = np.linspace(0, 1, 50)
-    roc = plot_roc({"CVM": (fpr, np.sqrt(fpr), 0.83), "SABeR-VAE": (fpr, fpr ** 0.25, 0.88)}, tmp_path / "roc.png")
+    roc = plot_roc({"CVM": (fpr, np.sqrt(fpr), 0.83), "SABeR-VAE": (fpr, fpr**0.25, 0.88)}, tmp_path / "roc.png")
     frame_scores = pd.DataFrame({"episode_id": 7, "t": np.arange(STEPS), "score": np.r_[np.zeros(15), np.ones(15)]})
     traj = plot_episode_scores(table, frame_scores, 7, GEOMETRY, tmp_path / "traj.png", threshold=0.5)
     rng = np.random.default_rng(0)

@@ -7,6 +7,7 @@ figures come from normal episodes of the same drivers after their first 2 s (the
 start-up transient, when a follower placed at a normal gap brakes to its leader's speed).
 Units: metres, seconds, radians.
 """
+
 from __future__ import annotations
 
 import functools
@@ -41,8 +42,9 @@ from saber_sim.stress import (
 from saber_sim.training import train_run
 
 ROOT = Path(__file__).resolve().parents[1]
-PLUGINS = {cls.__name__: f"policies.extra_anomalies:{cls.__name__}"
-           for cls in (SuddenBraking, Reversing, ErraticSpeeding)}
+PLUGINS = {
+    cls.__name__: f"policies.extra_anomalies:{cls.__name__}" for cls in (SuddenBraking, Reversing, ErraticSpeeding)
+}
 DT = 0.2  # [s] recording step
 ONSET = 3.5  # [s]
 ACTIVE = 8.0  # [s]
@@ -53,9 +55,16 @@ INTENSITY = 0.6
 
 def _preset(name: str, intensity: float, until_end: bool):
     total = ONSET + ACTIVE + (0.0 if until_end else 0.4)
-    return customise(get_preset("tiny"), behaviours=(name,), intensity=(intensity, intensity),
-                     behaviour_duration=(ACTIVE, ACTIVE), episode_duration=(total, total), onset=(ONSET, ONSET),
-                     tail=(0.4, 0.4), duration_scale=1.0)
+    return customise(
+        get_preset("tiny"),
+        behaviours=(name,),
+        intensity=(intensity, intensity),
+        behaviour_duration=(ACTIVE, ACTIVE),
+        episode_duration=(total, total),
+        onset=(ONSET, ONSET),
+        tail=(0.4, 0.4),
+        duration_scale=1.0,
+    )
 
 
 def _run(cls_name: str, seed: int, intensity: float) -> pd.DataFrame:
@@ -64,7 +73,7 @@ def _run(cls_name: str, seed: int, intensity: float) -> pd.DataFrame:
     return run_episode(_preset(cls.name, intensity, cls.until_end), task)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def episode(cls_name: str, seed: int, intensity: float = INTENSITY) -> pd.DataFrame:
     """One recorded episode of a plug-in (cached: do not modify the table)."""
     return _run(cls_name, seed, intensity)
@@ -97,14 +106,24 @@ def assert_keeps_its_lane(track: pd.DataFrame) -> None:
 @pytest.fixture(scope="module")
 def normal_reference() -> dict[str, float]:
     """Normal drivers' extreme figures after their first 2 s, over 16 normal 12 s episodes."""
-    preset = customise(get_preset("tiny"), train_episodes=0, val_episodes=0, test_normal_episodes=16,
-                       test_per_class=0, episode_duration=(12.0, 12.0))
+    preset = customise(
+        get_preset("tiny"),
+        train_episodes=0,
+        val_episodes=0,
+        test_normal_episodes=16,
+        test_per_class=0,
+        episode_duration=(12.0, 12.0),
+    )
     df = generate_tables(preset, seed=7, progress=False)["test"]
     tracks = [g.sort_values("t").iloc[SETTLED:] for _, g in df.groupby(["episode_id", "vehicle_id"])]
     acc = np.concatenate([acceleration(t) for t in tracks])
-    return {"min_acc": float(acc.min()), "max_acc": float(acc.max()), "min_speed": float(df["speed"].min()),
-            "max_speed": float(max(t["speed"].max() for t in tracks)),
-            "max_std": float(max(t["speed"].std() for t in tracks))}
+    return {
+        "min_acc": float(acc.min()),
+        "max_acc": float(acc.max()),
+        "min_speed": float(df["speed"].min()),
+        "max_speed": float(max(t["speed"].max() for t in tracks)),
+        "max_std": float(max(t["speed"].std() for t in tracks)),
+    }
 
 
 # -- physical signatures -----------------------------------------------------------------------
@@ -132,7 +151,7 @@ def test_reversing_moves_against_the_lane_while_facing_along_it(seed, normal_ref
     reverse_speed = 3.0 + 5.0 * INTENSITY  # [m/s]
     assert normal_reference["min_speed"] > 0 and a["speed"].min() <= -0.9 * reverse_speed
     stop = int(np.argmax(a["speed"].to_numpy() <= 0.0))  # first step at or below standstill
-    backwards = a.iloc[stop + 5:]  # 1 s after the stop
+    backwards = a.iloc[stop + 5 :]  # 1 s after the stop
     assert len(backwards) >= 10
     assert d * (a["x"].iloc[-1] - a["x"].iloc[stop]) < -5.0  # displaced against the lane direction
     assert (d * backwards["vx"] < 0).all() and (backwards["speed"] < 0).all()
@@ -143,8 +162,17 @@ def test_reversing_moves_against_the_lane_while_facing_along_it(seed, normal_ref
 
 def test_a_reversing_car_brakes_for_the_vehicle_behind_it():
     load_behaviour(PLUGINS["Reversing"])
-    env = DividedHighwayEnv(config={"scene": {"layout": "following", "behaviour": "reversing", "intensity": 0.5,
-                                              "onset": 0.0, "behaviour_duration": 5.0}})
+    env = DividedHighwayEnv(
+        config={
+            "scene": {
+                "layout": "following",
+                "behaviour": "reversing",
+                "intensity": 0.5,
+                "onset": 0.0,
+                "behaviour_duration": 5.0,
+            }
+        }
+    )
     env.reset(seed=0)
     driver, other = env.road.vehicles[:2]  # the acting vehicle and its leader
     behaviour = driver.behaviour
@@ -214,14 +242,16 @@ def test_plug_ins_are_deterministic_and_leave_the_global_random_state_alone():
 
 
 def test_importing_the_built_ins_does_not_register_the_plug_ins():
-    code = ("import policies.anomalies, policies.extra_anomalies; from policies.behaviour import REGISTRY, MAAD_CODES; "
-            "print(sorted(REGISTRY) == sorted(MAAD_CODES))")
+    code = (
+        "import policies.anomalies, policies.extra_anomalies; from policies.behaviour import REGISTRY, MAAD_CODES; "
+        "print(sorted(REGISTRY) == sorted(MAAD_CODES))"
+    )
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT)
     assert res.returncode == 0 and res.stdout.strip() == "True", res.stderr
 
 
 # -- plug-in loading -------------------------------------------------------------------------------
-ZOO = '''
+ZOO = """
 from policies.behaviour import Behaviour
 from policies.extra_anomalies import SuddenBraking
 
@@ -265,7 +295,7 @@ class MyBraking(SuddenBraking):
 
 
 NOT_A_CLASS = 3
-'''
+"""
 
 
 @pytest.fixture(scope="module")
@@ -284,23 +314,26 @@ def plugin_dir(tmp_path_factory):
         REGISTRY.pop(name, None)
 
 
-@pytest.mark.parametrize("spec, message", [
-    ("policies.extra_anomalies", "malformed.*'package.module:ClassName'"),
-    ("policies.extra_anomalies:A:B", "malformed"),
-    ("stress_no_such_module:X", "cannot import module 'stress_no_such_module'.*PYTHONPATH"),
-    ("stress_broken:X", "importing 'stress_broken' raised RuntimeError: boom; fix the module"),
-    ("stress_needs_dep:X", "importing 'stress_needs_dep' failed.*stress_no_such_dependency.*install"),
-    ("policies.extra_anomalies:Nope", "no attribute 'Nope'.*ErraticSpeeding.*Reversing.*SuddenBraking"),
-    ("stress_zoo:NOT_A_CLASS", "3 is not a Behaviour subclass; subclass policies.behaviour.Behaviour"),
-    ("policies.behaviour:register", "not a Behaviour subclass"),
-    ("policies.behaviour:Behaviour", "not a Behaviour subclass"),
-    ("stress_zoo:BadLayouts", r"unknown layouts \['motorway'\]; choose from.*'following'"),
-    ("stress_zoo:StringLayouts", "non-empty tuple of layout names"),
-    ("stress_zoo:NoControl", "does not implement control"),
-    ("stress_zoo:CamelName", "snake_case.*'camel_name'"),
-    ("stress_zoo:BadDuration", r"duration_range.*0 < low <= high.*\(4.0, 1.0\)"),
-    ("stress_zoo:Clash", "'tailgating' is taken by policies.anomalies.longitudinal.Tailgating"),
-])
+@pytest.mark.parametrize(
+    "spec, message",
+    [
+        ("policies.extra_anomalies", "malformed.*'package.module:ClassName'"),
+        ("policies.extra_anomalies:A:B", "malformed"),
+        ("stress_no_such_module:X", "cannot import module 'stress_no_such_module'.*PYTHONPATH"),
+        ("stress_broken:X", "importing 'stress_broken' raised RuntimeError: boom; fix the module"),
+        ("stress_needs_dep:X", "importing 'stress_needs_dep' failed.*stress_no_such_dependency.*install"),
+        ("policies.extra_anomalies:Nope", "no attribute 'Nope'.*ErraticSpeeding.*Reversing.*SuddenBraking"),
+        ("stress_zoo:NOT_A_CLASS", "3 is not a Behaviour subclass; subclass policies.behaviour.Behaviour"),
+        ("policies.behaviour:register", "not a Behaviour subclass"),
+        ("policies.behaviour:Behaviour", "not a Behaviour subclass"),
+        ("stress_zoo:BadLayouts", r"unknown layouts \['motorway'\]; choose from.*'following'"),
+        ("stress_zoo:StringLayouts", "non-empty tuple of layout names"),
+        ("stress_zoo:NoControl", "does not implement control"),
+        ("stress_zoo:CamelName", "snake_case.*'camel_name'"),
+        ("stress_zoo:BadDuration", r"duration_range.*0 < low <= high.*\(4.0, 1.0\)"),
+        ("stress_zoo:Clash", "'tailgating' is taken by policies.anomalies.longitudinal.Tailgating"),
+    ],
+)
 def test_malformed_plug_ins_are_one_line_errors_naming_spec_and_fix(plugin_dir, spec, message):
     with pytest.raises(ValueError, match=message) as err:
         load_behaviour(spec)
@@ -332,9 +365,16 @@ def test_stress_preset_keeps_the_training_scenes_and_its_seeds_differ_from_any_d
     counts = (stress.train_episodes, stress.val_episodes, stress.test_normal_episodes, stress.test_per_class)
     assert counts == (0, 0, 23, 50)
     assert stress.behaviours == ("reversing",) and stress.intensity == (0.5, 0.9) and stress.name == "maad+custom"
-    same = replace(stress, name=base.name, train_episodes=base.train_episodes, val_episodes=base.val_episodes,
-                   test_normal_episodes=base.test_normal_episodes, test_per_class=base.test_per_class,
-                   behaviours=base.behaviours, intensity=base.intensity)
+    same = replace(
+        stress,
+        name=base.name,
+        train_episodes=base.train_episodes,
+        val_episodes=base.val_episodes,
+        test_normal_episodes=base.test_normal_episodes,
+        test_per_class=base.test_per_class,
+        behaviours=base.behaviours,
+        intensity=base.intensity,
+    )
     assert same == base
     assert stress_preset(base, "reversing", 5, 2).intensity == base.intensity
     stress_seeds = {tuple(t.seed.generate_state(4)) for t in episode_tasks(stress, episode_entropy(0))}
@@ -363,8 +403,14 @@ def cvm_run(tiny_dataset, tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def vae_run(tiny_dataset, tmp_path_factory) -> Path:
-    return train_run("saber-vae", tiny_dataset, tmp_path_factory.mktemp("runs") / "saber-vae", epochs=1,
-                     progress=False, num_threads=1).parent
+    return train_run(
+        "saber-vae",
+        tiny_dataset,
+        tmp_path_factory.mktemp("runs") / "saber-vae",
+        epochs=1,
+        progress=False,
+        num_threads=1,
+    ).parent
 
 
 def _recomputed_auroc(scores: pd.DataFrame) -> float:
@@ -375,10 +421,29 @@ def _recomputed_auroc(scores: pd.DataFrame) -> float:
 def test_stress_cli_through_evaluate_py_with_a_plug_in_in_the_current_folder(cvm_run, tmp_path):
     (tmp_path / "my_plugins.py").write_text(textwrap.dedent(ZOO))
     out = tmp_path / "out"
-    res = subprocess.run([sys.executable, str(ROOT / "evaluate.py"), "stress", "--checkpoint", str(cvm_run),
-                          "--anomaly", "my_plugins:MyBraking", "--episodes", "3", "--normal-episodes", "2",
-                          "--seed", "1", "--out", str(out), "--no-progress"],
-                         capture_output=True, text=True, cwd=tmp_path)
+    res = subprocess.run(
+        [
+            sys.executable,
+            str(ROOT / "evaluate.py"),
+            "stress",
+            "--checkpoint",
+            str(cvm_run),
+            "--anomaly",
+            "my_plugins:MyBraking",
+            "--episodes",
+            "3",
+            "--normal-episodes",
+            "2",
+            "--seed",
+            "1",
+            "--out",
+            str(out),
+            "--no-progress",
+        ],
+        capture_output=True,
+        text=True,
+        cwd=tmp_path,
+    )
     assert res.returncode == 0, res.stderr
     assert "## Stress test: my_braking (my_plugins:MyBraking)" in res.stdout and "| cvm |" in res.stdout
     report = json.loads((out / "metrics.json").read_text())
@@ -393,9 +458,25 @@ def test_stress_cli_through_evaluate_py_with_a_plug_in_in_the_current_folder(cvm
 
 def test_stress_cli_on_a_saber_vae_reports_the_papers_metrics(vae_run, tmp_path, capsys):
     out = tmp_path / "out"
-    rc = main(["stress", "--checkpoint", str(vae_run / "checkpoint.pt"), "--anomaly", PLUGINS["ErraticSpeeding"],
-               "--episodes", "3", "--normal-episodes", "1", "--intensity", "0.9", "1.0", "--out", str(out),
-               "--no-progress"])
+    rc = main(
+        [
+            "stress",
+            "--checkpoint",
+            str(vae_run / "checkpoint.pt"),
+            "--anomaly",
+            PLUGINS["ErraticSpeeding"],
+            "--episodes",
+            "3",
+            "--normal-episodes",
+            "1",
+            "--intensity",
+            "0.9",
+            "1.0",
+            "--out",
+            str(out),
+            "--no-progress",
+        ]
+    )
     printed = capsys.readouterr().out
     assert rc == 0
     for title in ("AUROC", "AUPR-Abnormal", "AUPR-Normal", "FPR@95%TPR", "| saber-vae |", "| severe |"):
@@ -434,8 +515,10 @@ def test_bad_labels_and_bad_checkpoints_are_clear_one_line_cli_errors(cvm_run, p
         (["--checkpoint", str(cvm_run), "--anomaly", "stress_zoo:BadLabels"], "label 7; labels are 0, 1 or 2"),
         (["--checkpoint", str(cvm_run), "--anomaly", "stress_zoo:NoControl"], "does not implement control"),
         (["--checkpoint", str(tmp_path), "--anomaly", PLUGINS["Reversing"]], "no checkpoint at"),
-        (["--checkpoint", str(cvm_run), "--anomaly", PLUGINS["Reversing"], "--intensity", "0.5", "1.5"],
-         "intensity range"),
+        (
+            ["--checkpoint", str(cvm_run), "--anomaly", PLUGINS["Reversing"], "--intensity", "0.5", "1.5"],
+            "intensity range",
+        ),
     ]
     for args, message in cases:
         rc = main(["stress", *args, "--episodes", "1", "--normal-episodes", "0", "--no-progress"])

@@ -1,4 +1,5 @@
 """Smoke runs of the real train.py and evaluate.py on the tiny dataset, with tiny budgets."""
+
 from __future__ import annotations
 
 import json
@@ -23,8 +24,18 @@ def _run(script: str, *args: str) -> subprocess.CompletedProcess:
 @pytest.fixture(scope="module")
 def trained(tiny_dataset, tmp_path_factory):
     run = tmp_path_factory.mktemp("runs") / "saber-vae-seed0"
-    res = _run("train.py", "--model", "saber-vae", "--data", str(tiny_dataset), "--epochs", "2",
-               "--out", str(run), "--no-progress")
+    res = _run(
+        "train.py",
+        "--model",
+        "saber-vae",
+        "--data",
+        str(tiny_dataset),
+        "--epochs",
+        "2",
+        "--out",
+        str(run),
+        "--no-progress",
+    )
     assert res.returncode == 0, res.stderr
     return run
 
@@ -59,8 +70,20 @@ def test_evaluate_trains_scores_and_writes_tables_scores_and_plots(trained, tiny
     frames = test.groupby(["episode_id", "t"])["speed"].max().reset_index(name="score")
     frames.assign(model="max-speed", seed=0).to_parquet(outside)
     out = tmp_path / "eval"
-    res = _run("evaluate.py", "--data", str(tiny_dataset), "--runs", str(trained), "--models", "cvm",
-               "--scores", str(outside), "--out", str(out), "--no-progress")
+    res = _run(
+        "evaluate.py",
+        "--data",
+        str(tiny_dataset),
+        "--runs",
+        str(trained),
+        "--models",
+        "cvm",
+        "--scores",
+        str(outside),
+        "--out",
+        str(out),
+        "--no-progress",
+    )
     assert res.returncode == 0, res.stderr
     assert "| saber-vae |" in res.stdout and "| cvm |" in res.stdout and "| max-speed |" in res.stdout
     report = json.loads((out / "metrics.json").read_text())
@@ -80,8 +103,11 @@ def test_not_a_checkpoint_and_wrong_dataset_are_clear_errors(tmp_path, tiny_data
     res = _run("evaluate.py", "--data", str(tiny_dataset), "--runs", str(bogus), "--out", str(tmp_path / "e"))
     assert res.returncode == 2 and "not a saber-sim checkpoint" in res.stderr
     with pytest.raises(ValueError, match="preset_version"):
-        check_compatible({"dataset": {"preset_name": "tiny", "preset_version": 1, "dt": 0.2}},
-                         {"preset_name": "tiny", "preset_version": 2, "dt": 0.2}, "run")
+        check_compatible(
+            {"dataset": {"preset_name": "tiny", "preset_version": 1, "dt": 0.2}},
+            {"preset_name": "tiny", "preset_version": 2, "dt": 0.2},
+            "run",
+        )
 
 
 def test_unknown_model_lists_the_choices(tiny_dataset, tmp_path):

@@ -5,6 +5,7 @@ Modules by kind: :mod:`.lateral` (spreading, staggering), :mod:`.longitudinal`
 overtaking), :mod:`.loss_of_control` (off-road, skidding), :mod:`.wrong_way`; shared
 controllers in :mod:`.common`.
 """
+
 from __future__ import annotations
 
 from policies.anomalies import interaction, lateral, longitudinal, loss_of_control, wrong_way  # noqa: F401

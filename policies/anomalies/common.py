@@ -10,6 +10,7 @@ Longitudinal commands are built from the two terms of the Intelligent Driver Mod
 free-road term (or any other desired acceleration) plus the IDM interaction term with the
 leader, which is <= 0 and makes every behaviour brake for what is in front of it.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -119,16 +120,19 @@ class Anomaly(Behaviour):
                 best = (gap, float(np.dot(driver.velocity - v.velocity, direction)))
         return best
 
-    def braking(self, driver, lanes: list[LaneIndex], time_headway: float | None = None,
-                jam_gap: float | None = None) -> float:
+    def braking(
+        self, driver, lanes: list[LaneIndex], time_headway: float | None = None, jam_gap: float | None = None
+    ) -> float:
         """Strongest IDM interaction term [m/s2] over the leaders in ``lanes`` (0 with none).
 
         Headway [s] and jam gap [m] default to the driver's own.
         """
         th = driver.params.time_headway if time_headway is None else time_headway
         s0 = driver.params.jam_gap if jam_gap is None else jam_gap
-        terms = [interaction(driver.speed, gap, closing, th, s0)
-                 for gap, closing in filter(None, (self.leader(driver, ix) for ix in lanes))]
+        terms = [
+            interaction(driver.speed, gap, closing, th, s0)
+            for gap, closing in filter(None, (self.leader(driver, ix) for ix in lanes))
+        ]
         return min(terms, default=0.0)
 
     def cruise(self, driver, lane_index: LaneIndex, target_speed: float | None = None, lateral: float = 0.0) -> dict:
@@ -147,19 +151,26 @@ class Anomaly(Behaviour):
         leaders in the lanes the car heads for or overlaps, with an aggressive 0.3 s headway.
         """
         acc = speed_toward(driver, target_speed, limit=limit) + self.braking(
-            driver, self.lanes_ahead(driver, lane_index), time_headway=0.3, jam_gap=LENGTH + 2.0)
+            driver, self.lanes_ahead(driver, lane_index), time_headway=0.3, jam_gap=LENGTH + 2.0
+        )
         return self.command(driver, lane_index, lateral, acc)
 
-    def command(self, driver, lane_index: LaneIndex, lateral: float, acceleration: float,
-                reverse: bool = False) -> dict:
+    def command(
+        self, driver, lane_index: LaneIndex, lateral: float, acceleration: float, reverse: bool = False
+    ) -> dict:
         """The action dict: steering along ``lane_index`` (see :meth:`steer`), acceleration bounded to +-6 m/s2."""
-        return {"steering": self.steer(driver, lane_index, lateral, reverse),
-                "acceleration": float(np.clip(acceleration, -ACC_MAX, ACC_MAX))}
+        return {
+            "steering": self.steer(driver, lane_index, lateral, reverse),
+            "acceleration": float(np.clip(acceleration, -ACC_MAX, ACC_MAX)),
+        }
 
     def lanes_ahead(self, driver, lane_index: LaneIndex) -> list[LaneIndex]:
         """Lanes whose leaders matter while heading for ``lane_index``: it and every lane the body overlaps."""
-        covered = [ix for ix, lane in self.all_lanes
-                   if abs(lane.local_coordinates(driver.position)[1]) < lane.width_at(0.0) / 2 + driver.WIDTH / 2]
+        covered = [
+            ix
+            for ix, lane in self.all_lanes
+            if abs(lane.local_coordinates(driver.position)[1]) < lane.width_at(0.0) / 2 + driver.WIDTH / 2
+        ]
         return list(dict.fromkeys([lane_index, *covered]))
 
 

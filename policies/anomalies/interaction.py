@@ -3,6 +3,7 @@
 Longitudinal positions are compared on the onset lane (the carriageway's lanes are
 parallel), centre to centre; a *bumper gap* subtracts one car length.
 """
+
 from __future__ import annotations
 
 from highway_env.road.road import LaneIndex
@@ -105,8 +106,9 @@ class Thwarting(PartnerAnomaly):
         wanted = self.partner.target_lane_index
         if wanted[:2] == lane[:2] and ahead - LENGTH >= self.block_headway * self.partner.speed:
             lane = wanted
-        return self.push(driver, lane, self.partner.speed + self.margin, self.acceleration,
-                         lateral=driver.lateral_offset)
+        return self.push(
+            driver, lane, self.partner.speed + self.margin, self.acceleration, lateral=driver.lateral_offset
+        )
 
 
 class _CutIn(PartnerAnomaly):

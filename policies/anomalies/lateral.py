@@ -1,4 +1,5 @@
 """Lateral anomalies of a single driver: spreading over a lane line, staggering (weaving)."""
+
 from __future__ import annotations
 
 import numpy as np

@@ -1,4 +1,5 @@
 """Longitudinal anomalies: tailgating."""
+
 from __future__ import annotations
 
 from policies.anomalies.common import LENGTH, PartnerAnomaly

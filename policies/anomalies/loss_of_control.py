@@ -1,4 +1,5 @@
 """Loss of control: leaving the road, skidding."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -43,8 +44,10 @@ class OffRoad(Anomaly):
     def control(self, driver) -> dict:
         s, _ = self.along(driver)
         heading = self.lane.heading_at(s) + self.departure_angle  # + turns towards the lane's right
-        return {"steering": steering_for_heading(driver, heading),
-                "acceleration": speed_toward(driver, 0.0, limit=self.deceleration)}
+        return {
+            "steering": steering_for_heading(driver, heading),
+            "acceleration": speed_toward(driver, 0.0, limit=self.deceleration),
+        }
 
 
 @register
@@ -101,8 +104,10 @@ class Skidding(Anomaly):
     def control(self, driver) -> dict:
         # The driver counter-steers along the direction of motion and brakes; the slip model moves the car.
         braking = speed_toward(driver, self._floor, limit=self.deceleration)
-        return {"steering": float(np.clip(self._slip, -driver.MAX_STEERING_ANGLE, driver.MAX_STEERING_ANGLE)),
-                "acceleration": min(braking, 0.0)}
+        return {
+            "steering": float(np.clip(self._slip, -driver.MAX_STEERING_ANGLE, driver.MAX_STEERING_ANGLE)),
+            "acceleration": min(braking, 0.0),
+        }
 
     def dynamics(self, driver, dt: float) -> bool:
         if not self._started or driver.crashed or driver.impact is not None:

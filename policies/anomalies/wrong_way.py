@@ -1,4 +1,5 @@
 """Wrong-way driving: crossing the divider and driving on against the oncoming lanes."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -51,9 +52,11 @@ class WrongWay(Anomaly):
 
     def _oncoming_lane(self, driver) -> LaneIndex:
         """The lane nearest to the driver among those running against its direction."""
-        candidates = [(abs(lane.local_coordinates(driver.position)[1]), ix)
-                      for ix, lane in self.all_lanes
-                      if np.cos(lane.heading_at(0.0) - driver.heading) < -0.5]
+        candidates = [
+            (abs(lane.local_coordinates(driver.position)[1]), ix)
+            for ix, lane in self.all_lanes
+            if np.cos(lane.heading_at(0.0) - driver.heading) < -0.5
+        ]
         if not candidates:
             raise ValueError(f"{self.name}: the road has no lane in the opposite direction")
         return min(candidates)[1]

@@ -4,6 +4,7 @@ Episode ``i`` draws everything (its scene, its env seed, any re-draws) from the 
 child of ``numpy.random.SeedSequence(seed)``, so a dataset is byte-identical for the same
 seed and preset whatever the number of worker processes.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -53,9 +54,16 @@ def episode_tasks(preset: Preset, seed: int) -> list[EpisodeTask]:
 def scene_config(preset: Preset, behaviour: str, rng: np.random.Generator) -> dict:
     """The env config of one episode: its duration and scene, drawn from the episode's stream."""
     if behaviour == "normal":
-        return {"duration": float(rng.uniform(*preset.episode_duration)),
-                "scene": {"layout": NORMAL_LAYOUTS[int(rng.integers(len(NORMAL_LAYOUTS)))], "behaviour": None,
-                          "intensity": 0.0, "onset": 0.0, "behaviour_duration": None}}
+        return {
+            "duration": float(rng.uniform(*preset.episode_duration)),
+            "scene": {
+                "layout": NORMAL_LAYOUTS[int(rng.integers(len(NORMAL_LAYOUTS)))],
+                "behaviour": None,
+                "intensity": 0.0,
+                "onset": 0.0,
+                "behaviour_duration": None,
+            },
+        }
     cls = get_behaviour(behaviour)
     layout = cls.layouts[int(rng.integers(len(cls.layouts)))]
     intensity = float(rng.uniform(*preset.intensity))
@@ -66,9 +74,16 @@ def scene_config(preset: Preset, behaviour: str, rng: np.random.Generator) -> di
     shortest, longest = preset.episode_duration
     active = min(active, longest - onset - tail)  # the episode must fit its length range
     tail = max(tail, shortest - onset - active)
-    return {"duration": onset + active + tail,
-            "scene": {"layout": layout, "behaviour": behaviour, "intensity": intensity, "onset": onset,
-                      "behaviour_duration": active}}
+    return {
+        "duration": onset + active + tail,
+        "scene": {
+            "layout": layout,
+            "behaviour": behaviour,
+            "intensity": intensity,
+            "onset": onset,
+            "behaviour_duration": active,
+        },
+    }
 
 
 def base_config(preset: Preset) -> dict:
@@ -124,7 +139,9 @@ def _when_ready(env: DividedHighwayEnv, preset: Preset, config: dict, env_seed: 
     cls = get_behaviour(scene["behaviour"])
     if cls.ready.__func__ is Behaviour.ready.__func__:
         return config
-    env.reset(seed=env_seed, options={"config": {**base_config(preset), **config, "scene": {**scene, "behaviour": None}}})
+    env.reset(
+        seed=env_seed, options={"config": {**base_config(preset), **config, "scene": {**scene, "behaviour": None}}}
+    )
     subject, partner = env.road.vehicles[0], env.road.vehicles[1]
     longest = preset.episode_duration[1]
     for t in range(int(round(longest * preset.policy_frequency))):
@@ -194,8 +211,9 @@ def _empty() -> pd.DataFrame:
     return empty_table()
 
 
-def generate(preset: Preset, seed: int, out: str | os.PathLike, workers: int = 1, overwrite: bool = False,
-             progress: bool = True) -> dict:
+def generate(
+    preset: Preset, seed: int, out: str | os.PathLike, workers: int = 1, overwrite: bool = False, progress: bool = True
+) -> dict:
     """Write ``out/{train,val,test}.parquet`` and ``out/meta.json``; returns the meta dict.
 
     The files are written to a temporary folder beside ``out`` and moved into place at the
@@ -233,8 +251,10 @@ def dataset_meta(preset: Preset, seed: int, tables: dict[str, pd.DataFrame], has
             "episodes": int(df["episode_id"].nunique()),
             "rows": int(len(df)),
             "episodes_per_class": {k: int(v) for k, v in episodes.value_counts().sort_index().items()},
-            "frames": {name: int((frame_label == code).sum()) for name, code in
-                       (("normal", NORMAL), ("abnormal", ABNORMAL), ("ignore", IGNORE))},
+            "frames": {
+                name: int((frame_label == code).sum())
+                for name, code in (("normal", NORMAL), ("abnormal", ABNORMAL), ("ignore", IGNORE))
+            },
             "acting_rows": int(len(acting)),
         }
     return {

@@ -1,4 +1,5 @@
 """Read a generated dataset folder: ``{train,val,test}.parquet`` and ``meta.json``."""
+
 from __future__ import annotations
 
 import json
@@ -17,7 +18,9 @@ def read_meta(folder: str | Path) -> dict:
     """The dataset's ``meta.json``; a clear error if the folder is not a saber-sim dataset."""
     path = Path(folder) / "meta.json"
     if not path.is_file():
-        raise FileNotFoundError(f"{folder} is not a saber-sim dataset (no meta.json); create one with `saber-sim generate`")
+        raise FileNotFoundError(
+            f"{folder} is not a saber-sim dataset (no meta.json); create one with `saber-sim generate`"
+        )
     meta = json.loads(path.read_text())
     if meta.get("format") != DATASET_FORMAT:
         raise ValueError(f"{path}: unsupported dataset format {meta.get('format')!r}, expected {DATASET_FORMAT!r}")

@@ -26,6 +26,7 @@ the file's coordinates to highway-env's frame are parameters. Their defaults,
 centre line); they are inferred from that code, not checked against the released text files.
 To read back :func:`export_maad`'s output pass the dataset's geometry and ``transform=None``.
 """
+
 from __future__ import annotations
 
 import os
@@ -66,7 +67,9 @@ class Affine:
         a = np.asarray(self.matrix, dtype=float)
         b = np.asarray(self.offset, dtype=float)
         if a.shape != (2, 2) or b.shape != (2,) or not np.isfinite(a).all() or not np.isfinite(b).all():
-            raise ValueError(f"Affine needs a finite 2x2 matrix and a 2-vector offset, got {self.matrix}, {self.offset}")
+            raise ValueError(
+                f"Affine needs a finite 2x2 matrix and a 2-vector offset, got {self.matrix}, {self.offset}"
+            )
         if abs(np.linalg.det(a)) < 1e-12:
             raise ValueError(f"Affine matrix {self.matrix} is singular; it must be invertible")
 
@@ -96,7 +99,9 @@ def export_maad(tables: dict[str, pd.DataFrame], out_dir: str | os.PathLike, ove
     unknown = sorted(set(tables) - set(SPLITS))
     missing = [s for s in REQUIRED_SPLITS if s not in tables]
     if unknown or missing:
-        raise ValueError(f"export_maad got splits {sorted(tables)}; expected {list(REQUIRED_SPLITS)} and optionally 'val'")
+        raise ValueError(
+            f"export_maad got splits {sorted(tables)}; expected {list(REQUIRED_SPLITS)} and optionally 'val'"
+        )
     if out.exists() and not overwrite:
         raise FileExistsError(f"MAAD export {out} exists; pass overwrite=True (--overwrite) or choose another folder")
     scenes = {split: _scene_files(split, df) for split, df in tables.items()}
@@ -125,19 +130,29 @@ def _scene_files(split: str, df: pd.DataFrame) -> dict[str, str]:
         raise ValueError(f"{split} table has non-finite x, y or time_s values; MAAD files need finite numbers")
     acting = df["behavior"].to_numpy() != "normal"
     if ((label != NORMAL) & ~acting).any():
-        raise ValueError(f"{split} table has abnormal/ignore rows with behavior 'normal'; only acting vehicles carry labels 1 and 2")
+        raise ValueError(
+            f"{split} table has abnormal/ignore rows with behavior 'normal'; only acting vehicles carry labels 1 and 2"
+        )
     minor = np.where(acting & (label != NORMAL), df["behavior"].map(lambda b: MAAD_CODES.get(b, MAAD_ELSE)), VOID)
-    rows = pd.DataFrame({
-        "frame-id": df["t"].to_numpy(np.int64), "timestamp": df["time_s"].to_numpy(float),
-        "agent-id": df["vehicle_id"].to_numpy(np.int64), "x": df["x"].to_numpy(float), "y": df["y"].to_numpy(float),
-        "major-label": label.astype(np.int64), "minor-label": minor.astype(np.int64),
-        "episode_id": df["episode_id"].to_numpy(np.int64), "acting": acting,
-    }).sort_values(["episode_id", "frame-id", "agent-id"], kind="stable")
+    rows = pd.DataFrame(
+        {
+            "frame-id": df["t"].to_numpy(np.int64),
+            "timestamp": df["time_s"].to_numpy(float),
+            "agent-id": df["vehicle_id"].to_numpy(np.int64),
+            "x": df["x"].to_numpy(float),
+            "y": df["y"].to_numpy(float),
+            "major-label": label.astype(np.int64),
+            "minor-label": minor.astype(np.int64),
+            "episode_id": df["episode_id"].to_numpy(np.int64),
+            "acting": acting,
+        }
+    ).sort_values(["episode_id", "frame-id", "agent-id"], kind="stable")
     files = {}
     for episode, scene in rows.groupby("episode_id", sort=True):
         kind = "abnormal" if scene["acting"].any() else "normal"
-        files[f"{kind}_{episode:06d}.txt"] = scene[list(COLUMNS)].to_csv(sep="\t", header=False, index=False,
-                                                                          lineterminator="\n")
+        files[f"{kind}_{episode:06d}.txt"] = scene[list(COLUMNS)].to_csv(
+            sep="\t", header=False, index=False, lineterminator="\n"
+        )
     return files
 
 
@@ -179,7 +194,9 @@ def load_maad(
         raise ValueError(f"{root}: not a folder; expected a MAAD folder with train/ and test/ (val/ optional)")
     missing = [s for s in REQUIRED_SPLITS if not (root / s).is_dir()]
     if missing:
-        raise ValueError(f"{root}: missing split folders {missing}; expected a MAAD folder with train/ and test/ (val/ optional)")
+        raise ValueError(
+            f"{root}: missing split folders {missing}; expected a MAAD folder with train/ and test/ (val/ optional)"
+        )
     if dt is not None and not dt > 0:
         raise ValueError(f"dt must be > 0 [s], got {dt}")
     splits = [s for s in SPLITS if (root / s).is_dir()]
@@ -198,8 +215,11 @@ def load_maad(
     off = sum(int((~t["on_road"]).sum()) for t in out.values())
     total = sum(len(t) for t in out.values())
     if off > total / 2:
-        warnings.warn(f"{off} of {total} rows of {root} lie off the paved road of {geometry}; "
-                      "check the geometry and transform arguments", stacklevel=2)
+        warnings.warn(
+            f"{off} of {total} rows of {root} lie off the paved road of {geometry}; "
+            "check the geometry and transform arguments",
+            stacklevel=2,
+        )
     return out
 
 
@@ -208,7 +228,9 @@ def _scene_paths(split_dir: Path) -> list[Path]:
     paths = sorted(p for p in split_dir.iterdir() if not p.name.startswith("."))
     for p in paths:
         if not (p.is_file() and FILE_PATTERN.match(p.name)):
-            raise ValueError(f"{p}: stray entry in a split folder; expected only normal_<n>.txt and abnormal_<n>.txt files")
+            raise ValueError(
+                f"{p}: stray entry in a split folder; expected only normal_<n>.txt and abnormal_<n>.txt files"
+            )
     if not paths:
         raise ValueError(f"{split_dir}: no scene files; expected normal_<n>.txt / abnormal_<n>.txt")
     return paths
@@ -229,7 +251,9 @@ def _read_scene(path: Path) -> np.ndarray:
         try:
             values.append([float(v) for v in fields])
         except ValueError:
-            raise ValueError(f"{path}:{k}: non-numeric value in {fields}; expected numbers for {', '.join(COLUMNS)}") from None
+            raise ValueError(
+                f"{path}:{k}: non-numeric value in {fields}; expected numbers for {', '.join(COLUMNS)}"
+            ) from None
     data = np.array(values)
     _check_scene(path, data, [k for k, _ in numbered])
     return data
@@ -254,10 +278,16 @@ def _check_scene(path: Path, data: np.ndarray, line_numbers: list[int]) -> None:
         fail(int(np.argmax(bad)), "non-integer frame-id, agent-id or label", "integers in those columns")
     bad = ~np.isin(data[:, 5], (NORMAL, ABNORMAL, IGNORE))
     if bad.any():
-        fail(int(np.argmax(bad)), f"unknown major label {data[np.argmax(bad), 5]:g}", "0 normal, 1 abnormal or 2 ignore")
+        fail(
+            int(np.argmax(bad)), f"unknown major label {data[np.argmax(bad), 5]:g}", "0 normal, 1 abnormal or 2 ignore"
+        )
     bad = ~np.isin(data[:, 6], [VOID, *MAAD_NAMES])
     if bad.any():
-        fail(int(np.argmax(bad)), f"unknown minor label {data[np.argmax(bad), 6]:g}", f"-1 void or a class code 0-{MAAD_ELSE}")
+        fail(
+            int(np.argmax(bad)),
+            f"unknown minor label {data[np.argmax(bad), 6]:g}",
+            f"-1 void or a class code 0-{MAAD_ELSE}",
+        )
     bad = pd.DataFrame(data[:, [0, 2]]).duplicated().to_numpy()
     if bad.any():
         fail(int(np.argmax(bad)), "a second row for the same frame-id and agent-id", "one row per agent per frame")
@@ -281,10 +311,14 @@ def _timestep(scenes: list[tuple[Path, np.ndarray]]) -> float:
     dt = float(np.median(pooled))
     for path, s in steps.items():
         if len(s) and not (s > 0).all():
-            raise ValueError(f"{path}: timestamps do not increase with frame-id; expected increasing timestamps (or pass dt)")
+            raise ValueError(
+                f"{path}: timestamps do not increase with frame-id; expected increasing timestamps (or pass dt)"
+            )
         if len(s) and abs(np.median(s) - dt) > TIMESTAMP_TOLERANCE * dt:
-            raise ValueError(f"{path}: timestep {np.median(s):g} s differs from the folder's {dt:g} s; "
-                             "expected one recording rate (or pass dt)")
+            raise ValueError(
+                f"{path}: timestep {np.median(s):g} s differs from the folder's {dt:g} s; "
+                "expected one recording rate (or pass dt)"
+            )
     return dt
 
 
@@ -292,10 +326,21 @@ def _scene_table(path: Path, data: np.ndarray, episode: int, dt: float, transfor
     """Per-row columns of one scene that do not need the road."""
     frame_ids, t = np.unique(data[:, 0], return_inverse=True)
     pos = data[:, 3:5] if transform is None else transform.apply(data[:, 3:5])
-    df = pd.DataFrame({
-        "episode_id": episode, "t": t.astype(np.int64), "vehicle_id": data[:, 2].astype(np.int64),
-        "x": pos[:, 0], "y": pos[:, 1], "label": data[:, 5].astype(np.int8), "minor": data[:, 6].astype(np.int64),
-    }).sort_values(["vehicle_id", "t"], kind="stable").reset_index(drop=True)
+    df = (
+        pd.DataFrame(
+            {
+                "episode_id": episode,
+                "t": t.astype(np.int64),
+                "vehicle_id": data[:, 2].astype(np.int64),
+                "x": pos[:, 0],
+                "y": pos[:, 1],
+                "label": data[:, 5].astype(np.int8),
+                "minor": data[:, 6].astype(np.int64),
+            }
+        )
+        .sort_values(["vehicle_id", "t"], kind="stable")
+        .reset_index(drop=True)
+    )
     df["time_s"] = df["t"] * dt
     vehicle = df.groupby("vehicle_id", sort=False)
     steps = vehicle["t"].diff().to_numpy() * dt
@@ -319,7 +364,10 @@ def _behaviours(path: Path, df: pd.DataFrame) -> np.ndarray:
     names = {}
     for vid, found in codes.items():
         if len(found) > 1:
-            raise ValueError(f"{path}: agent {vid} has minor labels {found} on its abnormal/ignore rows; expected one class per agent")
+            raise ValueError(
+                f"{path}: agent {vid} has minor labels {found} on its abnormal/ignore rows; "
+                "expected one class per agent"
+            )
         names[vid] = MAAD_NAMES[found[0]] if found else MAAD_NAMES[MAAD_ELSE]
     return df["vehicle_id"].map(lambda v: names.get(v, "normal")).to_numpy(object)
 
@@ -331,8 +379,16 @@ def _add_road(df: pd.DataFrame, geometry: RoadGeometry, lanes: LaneGraph) -> pd.
     lane_index = np.array(nodes.lane_index, dtype=object).reshape(-1, 3)
     return df.assign(
         on_road=geometry.on_paved(pos),
-        lane_from=lane_index[:, 0], lane_to=lane_index[:, 1], lane_id=lane_index[:, 2].astype(np.int64),
-        front_x=nodes.front[:, 0], front_y=nodes.front[:, 1], front_ok=nodes.front_ok,
-        left_x=nodes.left[:, 0], left_y=nodes.left[:, 1], left_ok=nodes.left_ok,
-        right_x=nodes.right[:, 0], right_y=nodes.right[:, 1], right_ok=nodes.right_ok,
+        lane_from=lane_index[:, 0],
+        lane_to=lane_index[:, 1],
+        lane_id=lane_index[:, 2].astype(np.int64),
+        front_x=nodes.front[:, 0],
+        front_y=nodes.front[:, 1],
+        front_ok=nodes.front_ok,
+        left_x=nodes.left[:, 0],
+        left_y=nodes.left[:, 1],
+        left_ok=nodes.left_ok,
+        right_x=nodes.right[:, 0],
+        right_y=nodes.right[:, 1],
+        right_ok=nodes.right_ok,
     )

@@ -10,6 +10,7 @@ interacting vehicles, 25-127 steps at 5 Hz; its test split has 5 episodes per an
 and 25 normal ones (80 scenes, MAAD has 66), so that normal frames make up about as large a
 share as in MAAD's test split (~85 %).
 """
+
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field, replace
@@ -57,7 +58,9 @@ class Preset:
         return 1.0 / self.policy_frequency
 
     def validate(self) -> Preset:
-        counts = {k: getattr(self, k) for k in ("train_episodes", "val_episodes", "test_normal_episodes", "test_per_class")}
+        counts = {
+            k: getattr(self, k) for k in ("train_episodes", "val_episodes", "test_normal_episodes", "test_per_class")
+        }
         bad = [k for k, v in counts.items() if not isinstance(v, int) or v < 0]
         if bad:
             raise ValueError(f"episode counts must be non-negative integers, got {bad} = {[counts[k] for k in bad]}")
@@ -66,17 +69,24 @@ class Preset:
             raise ValueError(f"intensity range must satisfy 0 <= low <= high <= 1, got {self.intensity}")
         if not 0 < self.episode_duration[0] <= self.episode_duration[1]:
             raise ValueError(f"episode_duration must be a positive (low, high) range, got {self.episode_duration}")
-        if self.duration_scale <= 0 or (self.behaviour_duration is not None and not 0 < self.behaviour_duration[0]
-                                        <= self.behaviour_duration[1]):
-            raise ValueError(f"behaviour durations must be positive, got {self.behaviour_duration} x {self.duration_scale}")
+        if self.duration_scale <= 0 or (
+            self.behaviour_duration is not None and not 0 < self.behaviour_duration[0] <= self.behaviour_duration[1]
+        ):
+            raise ValueError(
+                f"behaviour durations must be positive, got {self.behaviour_duration} x {self.duration_scale}"
+            )
         if not 0 <= self.onset[0] <= self.onset[1] or self.onset[1] + self.tail[1] + 1.0 > self.episode_duration[1]:
-            raise ValueError(f"onset range {self.onset} and tail {self.tail} must leave at least 1 s of anomaly "
-                             f"within the longest episode ({self.episode_duration[1]} s)")
+            raise ValueError(
+                f"onset range {self.onset} and tail {self.tail} must leave at least 1 s of anomaly "
+                f"within the longest episode ({self.episode_duration[1]} s)"
+            )
         if self.background_vehicles < 0:
             raise ValueError(f"background_vehicles must be >= 0, got {self.background_vehicles}")
         if self.simulation_frequency < self.policy_frequency or self.simulation_frequency % self.policy_frequency:
-            raise ValueError("simulation_frequency must be a multiple of policy_frequency "
-                             f"(got {self.simulation_frequency} and {self.policy_frequency})")
+            raise ValueError(
+                "simulation_frequency must be a multiple of policy_frequency "
+                f"(got {self.simulation_frequency} and {self.policy_frequency})"
+            )
         from policies.behaviour import get_behaviour
 
         for b in self.behaviours:
@@ -90,12 +100,38 @@ class Preset:
 PRESETS: dict[str, Preset] = {
     p.id: p
     for p in (
-        Preset("maad", 2, train_episodes=80, val_episodes=16, test_normal_episodes=25, test_per_class=5,
-               duration_scale=0.75),
-        Preset("tiny", 2, train_episodes=6, val_episodes=3, test_normal_episodes=2, test_per_class=1,
-               episode_duration=(5.0, 16.0), onset=(2.0, 3.0), tail=(0.4, 1.0), duration_scale=0.5),
-        Preset("traffic", 2, train_episodes=40, val_episodes=8, test_normal_episodes=11, test_per_class=3,
-               background_vehicles=28, road=RoadGeometry(length=1600.0), background_range=600.0),
+        Preset(
+            "maad",
+            2,
+            train_episodes=80,
+            val_episodes=16,
+            test_normal_episodes=25,
+            test_per_class=5,
+            duration_scale=0.75,
+        ),
+        Preset(
+            "tiny",
+            2,
+            train_episodes=6,
+            val_episodes=3,
+            test_normal_episodes=2,
+            test_per_class=1,
+            episode_duration=(5.0, 16.0),
+            onset=(2.0, 3.0),
+            tail=(0.4, 1.0),
+            duration_scale=0.5,
+        ),
+        Preset(
+            "traffic",
+            2,
+            train_episodes=40,
+            val_episodes=8,
+            test_normal_episodes=11,
+            test_per_class=3,
+            background_vehicles=28,
+            road=RoadGeometry(length=1600.0),
+            background_range=600.0,
+        ),
         Preset("maad4x", 2, train_episodes=320, val_episodes=64, test_normal_episodes=100, test_per_class=20),
     )
 }
@@ -112,7 +148,7 @@ def get_preset(name: str) -> Preset:
 
 
 def customise(preset: Preset, **changes) -> Preset:
-    """A preset with some fields changed; its name gets a ``+custom`` mark so it is never mistaken for the frozen one."""
+    """A preset with some fields changed, named ``+custom`` so it is never mistaken for the frozen one."""
     changes = {k: v for k, v in changes.items() if v is not None}
     if not changes:
         return preset

@@ -1,4 +1,5 @@
 """Record a live road into the dataset table, one row per vehicle per step."""
+
 from __future__ import annotations
 
 import weakref
@@ -117,7 +118,10 @@ class Recorder:
             "t": np.full(len(vs), t),
             "time_s": np.full(len(vs), time_s),
             "vehicle_id": vids,
-            "x": pos[:, 0], "y": pos[:, 1], "vx": vel[:, 0], "vy": vel[:, 1],
+            "x": pos[:, 0],
+            "y": pos[:, 1],
+            "vx": vel[:, 0],
+            "vy": vel[:, 1],
             "heading": [_wrap(v.heading) for v in vs],
             "speed": [v.speed for v in vs],
             "on_road": on_road,
@@ -125,10 +129,18 @@ class Recorder:
             "lane_from": [ix[0] for ix in nodes.lane_index],
             "lane_to": [ix[1] for ix in nodes.lane_index],
             "lane_id": [ix[2] for ix in nodes.lane_index],
-            "front_x": nodes.front[:, 0], "front_y": nodes.front[:, 1], "front_ok": nodes.front_ok,
-            "left_x": nodes.left[:, 0], "left_y": nodes.left[:, 1], "left_ok": nodes.left_ok,
-            "right_x": nodes.right[:, 0], "right_y": nodes.right[:, 1], "right_ok": nodes.right_ok,
-            "label": labels, "behavior": behaviours, "intensity": intensities,
+            "front_x": nodes.front[:, 0],
+            "front_y": nodes.front[:, 1],
+            "front_ok": nodes.front_ok,
+            "left_x": nodes.left[:, 0],
+            "left_y": nodes.left[:, 1],
+            "left_ok": nodes.left_ok,
+            "right_x": nodes.right[:, 0],
+            "right_y": nodes.right[:, 1],
+            "right_ok": nodes.right_ok,
+            "label": labels,
+            "behavior": behaviours,
+            "intensity": intensities,
         }
         return {k: np.asarray(v) for k, v in cols.items()}
 

@@ -3,6 +3,7 @@
 Coordinates follow highway-env: x along the road [m], y across it [m], y pointing *down*
 on screen. Headings are measured from +x towards +y [rad], wrapped to (-pi, pi].
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -13,31 +14,45 @@ NORMAL, ABNORMAL, IGNORE = 0, 1, 2
 
 #: Column name -> numpy dtype, in file order.
 COLUMNS: dict[str, str] = {
-    "episode_id": "int64",   # unique within a dataset
-    "t": "int64",            # recorded step index within the episode
-    "time_s": "float64",     # [s] t / policy_frequency
-    "vehicle_id": "int64",   # stable within an episode (spawn order)
-    "x": "float64",          # [m]
-    "y": "float64",          # [m]
-    "vx": "float64",         # [m/s] position difference over dt (shows slip); first row: velocity
-    "vy": "float64",         # [m/s]
-    "heading": "float64",    # [rad] body heading, wrapped to (-pi, pi]
-    "speed": "float64",      # [m/s] signed body speed
-    "on_road": "bool",       # centre on the paved surface (lanes, shoulders, divider)
+    "episode_id": "int64",  # unique within a dataset
+    "t": "int64",  # recorded step index within the episode
+    "time_s": "float64",  # [s] t / policy_frequency
+    "vehicle_id": "int64",  # stable within an episode (spawn order)
+    "x": "float64",  # [m]
+    "y": "float64",  # [m]
+    "vx": "float64",  # [m/s] position difference over dt (shows slip); first row: velocity
+    "vy": "float64",  # [m/s]
+    "heading": "float64",  # [rad] body heading, wrapped to (-pi, pi]
+    "speed": "float64",  # [m/s] signed body speed
+    "on_road": "bool",  # centre on the paved surface (lanes, shoulders, divider)
     "crashed": "bool",
-    "lane_from": "str",      # lane occupied by position (saber_sim.lanes), graph edge start
+    "lane_from": "str",  # lane occupied by position (saber_sim.lanes), graph edge start
     "lane_to": "str",
     "lane_id": "int64",
-    "front_x": "float64", "front_y": "float64", "front_ok": "bool",
-    "left_x": "float64", "left_y": "float64", "left_ok": "bool",
-    "right_x": "float64", "right_y": "float64", "right_ok": "bool",
-    "label": "int8",         # 0 normal, 1 abnormal, 2 ignore
-    "behavior": "str",       # "normal", or the acting vehicle's behaviour name on all its rows
+    "front_x": "float64",
+    "front_y": "float64",
+    "front_ok": "bool",
+    "left_x": "float64",
+    "left_y": "float64",
+    "left_ok": "bool",
+    "right_x": "float64",
+    "right_y": "float64",
+    "right_ok": "bool",
+    "label": "int8",  # 0 normal, 1 abnormal, 2 ignore
+    "behavior": "str",  # "normal", or the acting vehicle's behaviour name on all its rows
     "intensity": "float64",  # behaviour intensity in [0, 1]; 0.0 for normal drivers
 }
 
 LANE_NODE_COLUMNS = (
-    "front_x", "front_y", "front_ok", "left_x", "left_y", "left_ok", "right_x", "right_y", "right_ok",
+    "front_x",
+    "front_y",
+    "front_ok",
+    "left_x",
+    "left_y",
+    "left_ok",
+    "right_x",
+    "right_y",
+    "right_ok",
 )
 
 

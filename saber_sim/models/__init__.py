@@ -1,10 +1,11 @@
 """Detectors: one per file, all on the :class:`saber_sim.models.base.Detector` interface."""
+
 from __future__ import annotations
+
+import importlib
 
 from saber_sim.models.base import Detector, load_checkpoint
 from saber_sim.models.cvm import CVM
-
-import importlib
 
 #: name -> detector class for models without torch.
 _EAGER: dict[str, type[Detector]] = {CVM.name: CVM}

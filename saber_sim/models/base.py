@@ -11,6 +11,7 @@ simulator. Scores are per vehicle per step; higher means more abnormal.
 - :meth:`Detector.causal_vehicle_scores`: the online score, the error of step t in the one
   window that ends at t (the only window containing t that is complete at t).
 """
+
 from __future__ import annotations
 
 import os

@@ -4,6 +4,7 @@ Per window, the first displacement ``c_1 - c_0`` is rolled forward from the firs
 the per-step error is the L2 distance of that straight-line guess to the observed position.
 (The paper's text says "last velocity"; its Table 1 number follows MAAD's definition.)
 """
+
 from __future__ import annotations
 
 import numpy as np

@@ -5,6 +5,7 @@ code; the decoder LSTM reads that code at every step and a linear layer outputs 
 Vehicles are folded into the batch axis; no inter-vehicle or lane information is used.
 Score: the reconstruction error ``||X_t - X_hat_t||_2`` [m] at every step of the window.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass

@@ -25,6 +25,7 @@ Score: the one-step prediction error ``||X_{t+1} - X_hat_{t+1}||_2`` [m]; step 0
 Online, :class:`SaberStepScorer` scores the last step of one window per step, reusing the
 previous window's embeddings.
 """
+
 from __future__ import annotations
 
 import math
@@ -339,7 +340,9 @@ class SaberDetector(TorchDetector):
         total = total + masked_mean(l2(out.x_rec[:, :, :-1], X[:, :, :-1], eps=1e-8), observed)
         if out.sigma is not None:
             total = total + cfg.beta1 * masked_mean(kl_standard_normal(out.mu_next, out.sigma_next), observed)
-            total = total + cfg.beta2 * masked_mean(kl_standard_normal(out.mu[:, :, :-1], out.sigma[:, :, :-1]), observed)
+            total = total + cfg.beta2 * masked_mean(
+                kl_standard_normal(out.mu[:, :, :-1], out.sigma[:, :, :-1]), observed
+            )
         return total
 
     def errors(self, module: SaberNet, x: WindowTensors) -> Tensor:

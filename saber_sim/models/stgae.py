@@ -35,6 +35,7 @@ normalises the adjacency with networkx's ``normalized_laplacian_matrix``, i.e.
 ``I - D^-1/2 A D^-1/2``; the default here is ``D^-1/2 A D^-1/2`` as specified for this
 project (``STGAENetConfig.laplacian`` switches to MAAD's operator).
 """
+
 from __future__ import annotations
 
 import math
@@ -238,8 +239,10 @@ class GaussianKDE:
         unique, inverse = np.unique(np.asarray(queries, np.float64), axis=0, return_inverse=True)
         chunk = max(1, self.PAIRS_PER_CHUNK // len(self.points_))
         scale = -0.5 / self.bandwidth**2
-        out = [torch.logsumexp(torch.cdist(q, self.points_).square() * scale + self.log_weights_, dim=1)
-               for q in torch.from_numpy(unique).split(chunk)]
+        out = [
+            torch.logsumexp(torch.cdist(q, self.points_).square() * scale + self.log_weights_, dim=1)
+            for q in torch.from_numpy(unique).split(chunk)
+        ]
         log_density = torch.cat(out).numpy() - self.log_norm_
         return log_density[inverse.reshape(-1)]
 
@@ -249,13 +252,24 @@ class _STGAEBase(TorchDetector):
 
     #: MAAD's ``config_stgae_train.yaml``: plain SGD (no momentum, no weight decay), lr 0.01 decayed
     #: by StepLR(150 epochs, gamma 0.2), 250 epochs, 128 windows per step, no early stopping
-    train_defaults = {"epochs": 250, "lr": 0.01, "batch_size": 128, "weight_decay": 0.0, "patience": None,
-                      "optimizer": "sgd", "momentum": 0.0, "lr_step": 150, "lr_gamma": 0.2}
+    train_defaults = {
+        "epochs": 250,
+        "lr": 0.01,
+        "batch_size": 128,
+        "weight_decay": 0.0,
+        "patience": None,
+        "optimizer": "sgd",
+        "momentum": 0.0,
+        "lr_step": 150,
+        "lr_gamma": 0.2,
+    }
 
     def build(self) -> nn.Module:
         return STGAENet(self.config.window, self.config.temporal_kernel, self.config.n_cnn, self.config.laplacian)
 
-    def _train_epoch(self, frames: FrameTensors, starts: np.ndarray, opt: torch.optim.Optimizer, shuffle: torch.Generator) -> float:
+    def _train_epoch(
+        self, frames: FrameTensors, starts: np.ndarray, opt: torch.optim.Optimizer, shuffle: torch.Generator
+    ) -> float:
         """One epoch of TorchDetector's loop, then :meth:`recalibrate_batchnorm` on the train windows."""
         loss = super()._train_epoch(frames, starts, opt, shuffle)
         self.recalibrate_batchnorm(frames)
@@ -289,7 +303,7 @@ class _STGAEBase(TorchDetector):
         self.module.eval()
 
     def loss(self, module: nn.Module, x: WindowTensors) -> Tensor:
-        """Bivariate NLL [nats], capped at ``MAX_NLL``: mean over present (step, agent) per window, then over windows."""
+        """Bivariate NLL [nats], capped at ``MAX_NLL``: mean over present (step, agent) per window, then windows."""
         params, _ = module(x.X, x.vehicle_mask)
         nll = bivariate_nll(params, x.X).clamp(max=MAX_NLL)
         m = x.vehicle_mask[:, None, :].expand_as(nll).to(nll.dtype)

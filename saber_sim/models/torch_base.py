@@ -32,13 +32,15 @@ from the next epoch with the same optimiser, learning-rate schedule, RNG and ear
 The optimiser is Adam by default (the paper's Appendix A) or SGD (``TrainConfig.optimizer``), with
 an optional StepLR schedule (``lr_step``, ``lr_gamma``) stepped once per epoch.
 """
+
 from __future__ import annotations
 
 import copy
 import math
 import warnings
+from collections.abc import Callable, Iterable
 from dataclasses import asdict, dataclass, fields
-from typing import Any, Callable, ClassVar, Iterable
+from typing import Any, ClassVar
 
 import numpy as np
 import torch
@@ -87,7 +89,9 @@ class TrainConfig:
         if self.optimizer not in OPTIMIZERS:
             raise ValueError(f"optimizer must be one of {OPTIMIZERS}, got {self.optimizer!r}")
         if self.momentum < 0 or (self.momentum and self.optimizer != "sgd"):
-            raise ValueError(f"momentum must be >= 0 and is for optimizer='sgd' only, got {self.momentum} with {self.optimizer!r}")
+            raise ValueError(
+                f"momentum must be >= 0 and is for optimizer='sgd' only, got {self.momentum} with {self.optimizer!r}"
+            )
         if self.lr_step is not None and self.lr_step < 1:
             raise ValueError(f"lr_step must be >= 1 epoch or None, got {self.lr_step}")
         if not 0.0 < self.lr_gamma <= 1.0:
@@ -121,7 +125,12 @@ class WindowTensors:
 
 def to_tensors(batch: WindowBatch, device: torch.device | str = "cpu") -> WindowTensors:
     """Copy a window batch to ``device`` (dtypes kept: float32 features, float64 positions, bool masks)."""
-    return WindowTensors(**{f.name: torch.from_numpy(np.ascontiguousarray(getattr(batch, f.name))).to(device) for f in fields(WindowTensors)})
+    return WindowTensors(
+        **{
+            f.name: torch.from_numpy(np.ascontiguousarray(getattr(batch, f.name))).to(device)
+            for f in fields(WindowTensors)
+        }
+    )
 
 
 def masked_mean(values: Tensor, mask: Tensor) -> Tensor:
@@ -148,7 +157,9 @@ class TorchDetector(Detector):
         if not isinstance(self.config, self.Config):
             raise TypeError(f"{type(self).__name__} needs a {self.Config.__name__}, got {type(self.config).__name__}")
         self.train_config = train if isinstance(train, TrainConfig) else self.default_train_config(**(train or {}))
-        super().__init__(window=self.config.window, radius=self.config.radius, batch_size=self.train_config.eval_batch_size)
+        super().__init__(
+            window=self.config.window, radius=self.config.radius, batch_size=self.train_config.eval_batch_size
+        )
         if self.train_config.num_threads:
             torch.set_num_threads(self.train_config.num_threads)
         self.device = torch.device(self.train_config.device)
@@ -205,13 +216,19 @@ class TorchDetector(Detector):
         self._progress = prog
 
         last = prog.epoch if self._patience_spent(prog) else cfg.epochs
-        bar = tqdm(range(prog.epoch, last), initial=prog.epoch, total=cfg.epochs, desc=self.name, disable=not cfg.progress)
+        bar = tqdm(
+            range(prog.epoch, last), initial=prog.epoch, total=cfg.epochs, desc=self.name, disable=not cfg.progress
+        )
         for epoch in bar:
             train_loss = self._train_epoch(train, starts, opt, shuffle)
             if not math.isfinite(train_loss):
                 self.history.append([train_loss, None])
-                warnings.warn(f"{self.name}: non-finite training loss in epoch {epoch + 1}; training stops there "
-                              f"and keeps the weights of the best epoch so far", RuntimeWarning, stacklevel=2)
+                warnings.warn(
+                    f"{self.name}: non-finite training loss in epoch {epoch + 1}; training stops there "
+                    f"and keeps the weights of the best epoch so far",
+                    RuntimeWarning,
+                    stacklevel=2,
+                )
                 break
             if prog.scheduler is not None:
                 prog.scheduler.step()
@@ -247,7 +264,9 @@ class TorchDetector(Detector):
         prog.best_state = resume["best_state_dict"]
         self.history = [list(h) for h in resume["history"]]
 
-    def _train_epoch(self, frames: FrameTensors, starts: np.ndarray, opt: torch.optim.Optimizer, shuffle: torch.Generator) -> float:
+    def _train_epoch(
+        self, frames: FrameTensors, starts: np.ndarray, opt: torch.optim.Optimizer, shuffle: torch.Generator
+    ) -> float:
         self.module.train()
         order = torch.randperm(len(starts), generator=shuffle).numpy()
         total, count = 0.0, 0
@@ -322,7 +341,9 @@ class TorchDetector(Detector):
         """Rebuild ``cls(Config(**model), TrainConfig(**train))``; a CUDA device falls back to CPU if absent."""
         train = dict(config["train"])
         if train["device"].startswith("cuda") and not torch.cuda.is_available():
-            warnings.warn(f"{cls.name}: checkpoint trained on {train['device']}, no CUDA here: loading on cpu", stacklevel=2)
+            warnings.warn(
+                f"{cls.name}: checkpoint trained on {train['device']}, no CUDA here: loading on cpu", stacklevel=2
+            )
             train["device"] = "cpu"
         return cls(cls.Config(**config["model"]), TrainConfig(**train))
 
