@@ -6,6 +6,7 @@ import gymnasium as gym
 
 from envs.divided_highway import DividedHighwayEnv
 
+SABER_SIM = True  #: marks the package as saber-sim's (checked by saber_sim on import)
 ENV_ID = "saber/DividedHighway-v0"
 
 if ENV_ID not in gym.registry:
