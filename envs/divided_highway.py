@@ -7,7 +7,15 @@ layout's subject. Every recorded vehicle is a :class:`~policies.driver.NormalDri
 
 ``"ego": "driver"`` makes the subject highway-env's controlled vehicle (its actions are
 ignored: it drives itself, so it is a driver of the scene like any other). ``"ego": "agent"``
-adds an agent-controlled ego in the eastbound carriageway that is not recorded.
+adds an agent-controlled ego (``vid`` -1) that is not recorded: by default in the eastbound
+outer lane, or where the scene's ``ego_placement`` puts it (:mod:`envs.placement`; the
+closed loop places it where the anomaly endangers it). ``ego_cruise_speed`` [m/s] is the speed
+the ego's slot wants (an ego policy's cruise speed).
+
+``scene["wait_ready"]`` starts a behaviour live, at the first policy step from the scheduled
+onset on where its :meth:`~policies.behaviour.Behaviour.ready` holds (the dataset generator
+instead finds that step in a first run, so its labels are known from the start);
+``scene["onset"]`` is None until then.
 """
 
 from __future__ import annotations
@@ -20,11 +28,13 @@ from highway_env.envs.common.abstract import AbstractEnv
 from highway_env.road.road import Road
 
 from envs.layouts import NORMAL_LAYOUTS, Slot, get_layout
+from envs.placement import EgoSpot, partner_spot, subject_spot, subject_with_lane
 from envs.road import RoadGeometry, build_network, edge_of
-from policies.behaviour import get_behaviour
+from policies.behaviour import Behaviour, EgoPlacement, get_behaviour
 from policies.driver import DriverDistribution, NormalDriver
 
 MIN_SPAWN_GAP = 25.0  # [m] between background vehicles in one lane at spawn
+AGENT_CRUISE_SPEED = 25.0  # [m/s] the default agent ego's wanted speed (``ego_cruise_speed``)
 
 
 class DividedHighwayEnv(AbstractEnv):
@@ -48,6 +58,8 @@ class DividedHighwayEnv(AbstractEnv):
                     "intensity": 0.5,  # [0, 1] mild to severe
                     "onset": 3.0,  # [s]
                     "behaviour_duration": None,  # [s]; None draws from the behaviour's range
+                    "ego_placement": None,  # with "ego": "agent": a policies.behaviour.EgoPlacement (or its dict)
+                    "wait_ready": False,  # start the behaviour once Behaviour.ready holds, from the onset on
                 },
                 "background_vehicles": 0,  # extra normal drivers on both carriageways
                 "background_range": 400.0,  # [m] from each carriageway's start where they spawn
@@ -89,9 +101,16 @@ class DividedHighwayEnv(AbstractEnv):
         subject_rng, partner_rng, behaviour_rng, background_rng = rng.spawn(4)
         a, b = pop.sample(subject_rng), pop.sample(partner_rng)
         subject_slot, partner_slot = get_layout(layout)(rng, geo, float(self.config["duration"]), a, b)
+        placement = self._placement(scene)
+        if placement is not None and placement.slot == "subject":
+            subject_slot = subject_with_lane(placement, subject_slot, geo)
         self.road.vehicles = []
         subject = self._spawn(subject_slot, subject_rng, vid=0)
-        partner = self._spawn(partner_slot, partner_rng, vid=1)
+        ego = None
+        if placement is not None and placement.slot == "partner":
+            ego = partner = self._spawn_ego(partner_spot(partner_slot))
+        else:
+            partner = self._spawn(partner_slot, partner_rng, vid=1)
         self.scene = {
             "layout": layout,
             "behaviour": "normal",
@@ -99,30 +118,64 @@ class DividedHighwayEnv(AbstractEnv):
             "onset": None,
             "duration": None,
             "acting_vid": None,
-            "partner_vid": 1,
+            "partner_vid": partner.vid,
         }
+        self._waiting = None
         if scene["behaviour"] is not None:
-            cls = get_behaviour(scene["behaviour"])
-            if layout not in cls.layouts:
-                raise ValueError(f"behaviour {cls.name!r} does not act in layout {layout!r}; use one of {cls.layouts}")
-            duration = scene["behaviour_duration"] or float(behaviour_rng.uniform(*cls.duration_range))
-            behaviour = cls(float(scene["intensity"]), float(scene["onset"]), duration, behaviour_rng)
-            behaviour.partner = partner
-            subject.attach(behaviour)
-            self.scene.update(
-                behaviour=cls.name,
-                intensity=behaviour.intensity,
-                onset=behaviour.onset,
-                duration=duration,
-                acting_vid=0,
+            self._attach_behaviour(scene, layout, subject, partner, behaviour_rng)
+        if placement is not None and ego is None:
+            onset = float(scene.get("onset") or 0.0)
+            name = scene["behaviour"] or "the normal scene"
+            ego_rng = rng.spawn(1)[0]
+            ego = self._spawn_ego(
+                subject_spot(placement, subject_slot, self.road.network, geo, onset, ego_rng, self.road.vehicles, name)
             )
         self._spawn_background(background_rng, pop, first_vid=2)
         if self.config["ego"] == "agent":
-            self._spawn_agent_ego(rng)
+            if ego is None:
+                self._spawn_agent_ego(rng)
+            else:
+                self.controlled_vehicles = [ego]
         elif self.config["ego"] == "driver":
             self.controlled_vehicles = [subject]
         else:
             raise ValueError(f"config 'ego' must be 'driver' or 'agent', got {self.config['ego']!r}")
+
+    def _placement(self, scene: dict) -> EgoPlacement | None:
+        """The scene's ego placement (agent ego only), or None for the default agent-ego spot."""
+        placement = scene.get("ego_placement")
+        if placement is None:
+            return None
+        if self.config["ego"] != "agent":
+            raise ValueError("scene 'ego_placement' needs config 'ego': 'agent'")
+        return placement if isinstance(placement, EgoPlacement) else EgoPlacement.from_dict(placement)
+
+    def _attach_behaviour(self, scene: dict, layout: str, subject: NormalDriver, partner, rng) -> None:
+        cls = get_behaviour(scene["behaviour"])
+        if layout not in cls.layouts:
+            raise ValueError(f"behaviour {cls.name!r} does not act in layout {layout!r}; use one of {cls.layouts}")
+        duration = scene["behaviour_duration"] or float(rng.uniform(*cls.duration_range))
+        behaviour = cls(float(scene["intensity"]), float(scene["onset"]), duration, rng)
+        behaviour.partner = partner
+        subject.attach(behaviour)
+        self.scene.update(
+            behaviour=cls.name, intensity=behaviour.intensity, onset=behaviour.onset, duration=duration, acting_vid=0
+        )
+        if scene.get("wait_ready") and cls.ready.__func__ is not Behaviour.ready.__func__:
+            # the onset becomes the first policy step, at or after the scheduled one, where ready() holds
+            self._waiting = (behaviour.onset, cls, subject, partner)
+            behaviour.onset = np.inf
+            self.scene["onset"] = None
+
+    def _spawn_ego(self, spot: EgoSpot):
+        """The agent-controlled ego (``vid`` -1, not recorded) at ``spot``; its cruise speed goes to ``scene``."""
+        lane = self.road.network.get_lane(spot.lane_index)
+        ego = self.action_type.vehicle_class(self.road, lane.position(spot.s, 0.0), lane.heading_at(spot.s), spot.speed)
+        ego.vid = -1
+        ego.recorded = False
+        self.road.vehicles.append(ego)
+        self.ego_cruise_speed = spot.cruise_speed
+        return ego
 
     def _spawn(self, slot: Slot, rng: np.random.Generator, vid: int) -> NormalDriver:
         edge = edge_of(slot.direction)
@@ -181,17 +234,28 @@ class DividedHighwayEnv(AbstractEnv):
                 break
         else:
             raise ValueError("no free spot for the agent ego; lower the traffic")
-        ego = self.action_type.vehicle_class(self.road, lane.position(s, 0.0), lane.heading_at(s), 22.0)
-        ego.vid = -1
-        ego.recorded = False
-        self.road.vehicles.append(ego)
-        self.controlled_vehicles = [ego]
+        self.controlled_vehicles = [self._spawn_ego(EgoSpot(lane_index, s, 22.0, AGENT_CRUISE_SPEED))]
 
     # -- stepping ------------------------------------------------------------------------
     def advance(self) -> None:
         """One policy step of the simulation with no action and no observation (for recording)."""
         self.time += 1 / self.config["policy_frequency"]
         self._simulate(None)
+
+    def _simulate(self, action=None) -> None:
+        self._start_when_ready()
+        super()._simulate(action)
+
+    def _start_when_ready(self) -> None:
+        """With ``scene["wait_ready"]``: start a waiting behaviour at this policy step if its situation holds."""
+        if self._waiting is None:
+            return
+        scheduled, cls, subject, partner = self._waiting
+        now = self.time - 1 / self.config["policy_frequency"]  # step() advanced the clock before simulating
+        if now >= scheduled - 1e-9 and cls.ready(subject, partner):
+            subject.behaviour.onset = now
+            self.scene["onset"] = now
+            self._waiting = None
 
     def _reward(self, action) -> float:
         if self.vehicle.crashed:

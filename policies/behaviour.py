@@ -15,11 +15,13 @@ until ``onset + duration``. Writing a new one is a subclass plus registration::
 Hooks, all optional but ``control``: ``start``/``stop`` (once, at onset and end; e.g. to
 change IDM parameters and return ``None`` from ``control`` so the IDM keeps driving),
 ``dynamics`` (replace the vehicle's state integration, e.g. a slip model), ``label``.
-``partner`` is the scene's designated neighbour (victim, leader...), or None.
+``partner`` is the scene's designated neighbour (victim, leader...), or None. ``ego`` (an
+:class:`EgoPlacement`) says where a closed-loop ego starts so that the behaviour endangers it.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import ClassVar
 
 import numpy as np
@@ -45,6 +47,63 @@ MAAD_CODES: dict[str, int] = {
 MAAD_ELSE = 11
 
 
+PLACEMENT_SLOTS = ("partner", "subject")
+
+
+@dataclass(frozen=True)
+class EgoPlacement:
+    """Where a closed-loop ego starts so that a behaviour endangers it (read by :mod:`envs.divided_highway`).
+
+    ``slot="partner"``: the ego drives the scene partner's slot (its start, lane and desired
+    speed) and the behaviour acts on it (``Behaviour.partner`` is the ego). ``slot="subject"``:
+    the ego starts so that, at the scheduled onset and at constant speeds, it is ``ahead`` [m]
+    ahead of the acting vehicle along the acting vehicle's direction of travel (negative:
+    behind), driving at the acting vehicle's desired speed, in one of ``lanes``: offsets from the
+    acting vehicle's lane, +1 to its right, -1 to its left, 0 its own lane (one that exists is
+    drawn; if none does, the acting vehicle is moved to a lane where one does), or, with
+    ``oncoming``, the lane ids of the opposite carriageway (0 next to the divider), heading
+    towards the acting vehicle. ``layouts`` are the scene layouts of closed-loop episodes
+    (None: the behaviour's own).
+    """
+
+    slot: str = "subject"
+    lanes: tuple[int, ...] = (0,)
+    ahead: tuple[float, float] = (-40.0, -25.0)  # [m] at the scheduled onset
+    oncoming: bool = False
+    layouts: tuple[str, ...] | None = None
+
+    def __post_init__(self) -> None:
+        if self.slot not in PLACEMENT_SLOTS:
+            raise ValueError(f"EgoPlacement.slot must be one of {PLACEMENT_SLOTS}, got {self.slot!r}")
+        if not self.lanes or not all(isinstance(x, int) and not isinstance(x, bool) for x in self.lanes):
+            raise ValueError(f"EgoPlacement.lanes must be a non-empty tuple of ints, got {self.lanes!r}")
+        lo, hi = self.ahead
+        if not (np.isfinite(lo) and np.isfinite(hi) and lo <= hi):
+            raise ValueError(f"EgoPlacement.ahead must be a finite (low, high) range [m], got {self.ahead!r}")
+        if self.layouts is not None and not self.layouts:
+            raise ValueError("EgoPlacement.layouts must name at least one layout, or be None")
+
+    def to_dict(self) -> dict:
+        return {
+            "slot": self.slot,
+            "lanes": list(self.lanes),
+            "ahead": list(self.ahead),
+            "oncoming": self.oncoming,
+            "layouts": None if self.layouts is None else list(self.layouts),
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict) -> EgoPlacement:
+        layouts = d.get("layouts")
+        return cls(
+            d["slot"],
+            tuple(d["lanes"]),
+            tuple(d["ahead"]),
+            bool(d["oncoming"]),
+            None if layouts is None else tuple(layouts),
+        )
+
+
 class Behaviour:
     """Base class of anomaly behaviours (see the module docstring)."""
 
@@ -57,6 +116,8 @@ class Behaviour:
     until_end: ClassVar[bool] = False
     #: [s] latest sensible onset, for behaviours bound to a manoeuvre early in the scene (None: any)
     latest_onset: ClassVar[float | None] = None
+    #: where a closed-loop ego starts to be endangered (default: 25-40 m behind the acting vehicle in its lane)
+    ego: ClassVar[EgoPlacement] = EgoPlacement()
 
     def __init__(self, intensity: float, onset: float, duration: float, rng: np.random.Generator) -> None:
         if not 0.0 <= intensity <= 1.0:

@@ -1,51 +1,62 @@
-"""Ego policies for closed-loop runs: a reactive ego that uses per-vehicle anomaly scores, and a passive one.
+"""Ego policies for closed-loop runs: passive, and reactive to the vehicles it is warned about.
 
 Both drive the agent-controlled ego of :class:`~envs.divided_highway.DividedHighwayEnv`
 (``"ego": "agent"``, an :class:`~highway_env.vehicle.controller.MDPVehicle`) through
-highway-env's ``DiscreteMetaAction`` (:data:`ACTIONS`). They read the road and the ego from
-the env and get the anomaly scores as an input, ``{vehicle_id: score}`` and a threshold
-(e.g. ``info["vehicle_scores"]`` of an anomaly-score wrapper): they never run a detector.
-A score's vehicle is the road vehicle whose ``vid`` equals its id (saber-sim drivers); the
-ego itself and vehicles without a ``vid`` are never reacted to.
+highway-env's ``DiscreteMetaAction`` (:data:`ACTIONS`; target speeds :data:`TARGET_SPEEDS`).
+They read the road and the ego from the env and get, as an input, the ids of the vehicles
+they are warned about (``alarmed``): an alarm rule's output for a detector-driven ego, the
+ground truth for an oracle. They never run a detector. An id is the road vehicle whose
+``vid`` equals it (saber-sim drivers); the ego itself and vehicles without a ``vid`` are never
+reacted to. The ego's wanted speed is the env's ``ego_cruise_speed`` [m/s] where it has one
+(the speed of the scene slot the ego drives), else ``cruise_speed``.
 
 Geometry is measured in the frame of the ego's current lane: ``s`` along it, ``r`` across it
 [m]. A vehicle is *in a lane* when its centre lies within half a lane width of that lane's
 centre line, whatever its carriageway or heading (a wrong-way driver in the ego's lane counts).
 
-Normal driving (:class:`PassiveEgo`, and :class:`ReactiveEgo` while nothing is flagged), first
-rule that applies:
+Normal driving (:class:`PassiveEgo`, and :class:`ReactiveEgo` while warned about nothing) is
+lane keeping with adaptive cruise control and overtaking, first rule that applies:
 
 1. too close: the leader's time headway ``gap / v_ego`` is below ``time_headway`` [s], or the
    time-to-collision (:func:`ttc_ahead`) is below ``min_ttc`` [s]: SLOWER;
-2. keep right: if the lane to the right (higher lane id, same carriageway) is free
-   (:meth:`PassiveEgo.lane_free`) and no lane change is under way: LANE_RIGHT;
-3. speed: FASTER / SLOWER / IDLE moves the target speed toward ``cruise_speed`` [m/s].
+2. overtake: a leader within ``overtake_gap`` [m] drives at least ``overtake_margin`` [m/s]
+   slower than the cruise speed, the lane to the left (same carriageway) is free
+   (:meth:`PassiveEgo.lane_free`) and no lane change is under way: LANE_LEFT;
+3. speed: FASTER / SLOWER / IDLE moves the target speed to the target speed nearest the cruise
+   speed.
 
-Reaction (:class:`ReactiveEgo`), while a vehicle is *flagged*: its score is above the
-threshold and it is within ``react_range`` [m] of the ego along the lane (ahead or behind),
-first rule that applies:
+The ego holds its lane otherwise (no keep-right move): it stays where the scene placed it.
+
+Reaction (:class:`ReactiveEgo`), while an alarmed vehicle is within ``react_range`` [m] of the
+ego along the lane (ahead or behind), first rule that applies:
 
 1. move away: if a neighbour lane *of the ego's carriageway* (same road edge: never across
    the divider) puts the ego at least ``LATERAL_MARGIN`` [m] further sideways from the nearest
-   flagged vehicle than the current lane, and is free, and no lane change is under way:
+   alarmed vehicle than the current lane, and is free, and no lane change is under way:
    LANE_LEFT / LANE_RIGHT toward it;
-2. more headway: too close (as above) with ``react_headway`` [s] instead of ``time_headway``: SLOWER;
-3. slow down: FASTER / SLOWER / IDLE moves the target speed toward
-   ``min(cruise_speed, react_speed)`` [m/s].
-
-Keep-right is off while reacting (it would undo rule 1).
+2. beside: the nearest alarmed vehicle is in another lane and overlaps the ego lengthwise
+   (centres less than ``LEVEL`` [m] apart along the lane): get clear of it lengthwise, FASTER
+   if the ego is ahead of it, SLOWER if not;
+3. behind: the nearest alarmed vehicle is more than a car length behind: normal driving
+   (braking would let it run into the ego);
+4. otherwise slow down: normal driving with ``react_headway`` [s] instead of ``time_headway``
+   and the speed capped at ``react_speed`` [m/s]; no overtaking.
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Collection
 from typing import Any
 
 import numpy as np
 
 #: highway-env's DiscreteMetaAction indices (its default action set)
 ACTIONS = {"LANE_LEFT": 0, "IDLE": 1, "LANE_RIGHT": 2, "FASTER": 3, "SLOWER": 4}
+#: [m/s] the ego's DiscreteMetaAction target speeds: 1 m/s apart, so the ego holds its slot's
+#: speed and one SLOWER per 0.2 s policy step brakes at up to about 5 m/s2
+TARGET_SPEEDS = tuple(float(v) for v in range(0, 41))
 LATERAL_MARGIN = 1.0  # [m] a lane change away must gain at least this much lateral distance
+LEVEL = 8.0  # [m] a vehicle in another lane whose centre is closer than this along the lane is beside the ego
 
 
 def in_lane(lane, position: np.ndarray) -> bool:
@@ -93,39 +104,61 @@ def ttc_ahead(road, ego) -> float:
 
 
 class PassiveEgo:
-    """Normal driving that ignores anomaly scores (the baseline); rules in the module docstring.
+    """Normal driving that ignores warnings (the baseline); rules in the module docstring.
 
     Args:
-        cruise_speed: [m/s] speed it holds in free flow (snapped to the ego's target speeds).
+        cruise_speed: [m/s] wanted speed where the env gives no ``ego_cruise_speed``.
         time_headway: [s] least gap / own speed to the leader before it slows.
         min_ttc: [s] least time-to-collision with the leader before it slows.
         lane_change_gap: [m] a lane is free when no vehicle in it is within this distance
             along the road, ahead or behind, of the ego.
+        overtake_gap: [m] a slower leader within this bumper gap is overtaken.
+        overtake_margin: [m/s] how much slower than the cruise speed a leader must be.
     """
 
     def __init__(
-        self, cruise_speed: float = 25.0, time_headway: float = 1.5, min_ttc: float = 4.0, lane_change_gap: float = 20.0
+        self,
+        cruise_speed: float = 25.0,
+        time_headway: float = 1.5,
+        min_ttc: float = 4.0,
+        lane_change_gap: float = 20.0,
+        overtake_gap: float = 40.0,
+        overtake_margin: float = 2.0,
     ) -> None:
         self.cruise_speed = cruise_speed
         self.time_headway = time_headway
         self.min_ttc = min_ttc
         self.lane_change_gap = lane_change_gap
+        self.overtake_gap = overtake_gap
+        self.overtake_margin = overtake_margin
 
-    def act(self, env, vehicle_scores: Mapping[int, float], threshold: float) -> int:
-        """The DiscreteMetaAction for this step; scores [m] and ``threshold`` [m] are ignored."""
+    def act(self, env, alarmed: Collection[int] = ()) -> int:
+        """The DiscreteMetaAction for this step; ``alarmed`` is ignored."""
         return self.cruise(env.unwrapped)
 
     # -- shared rules -----------------------------------------------------------------------
-    def cruise(self, env, speed: float | None = None, headway: float | None = None, keep_right: bool = True) -> int:
-        """Normal rules 1-3 with an optional lower speed [m/s] and longer headway [s]."""
+    def wanted_speed(self, env) -> float:
+        """[m/s] the env's ``ego_cruise_speed``, else ``cruise_speed``."""
+        return float(getattr(env, "ego_cruise_speed", self.cruise_speed))
+
+    def cruise(self, env, speed: float | None = None, headway: float | None = None, overtake: bool = True) -> int:
+        """Normal rules 1-3 with an optional speed cap [m/s] and longer headway [s]."""
         ego = env.vehicle
         if self.too_close(env, self.time_headway if headway is None else headway):
             return ACTIONS["SLOWER"]
-        if keep_right and not self.changing_lane(ego):
-            right = self.neighbour_lanes(env)[1]
-            if right is not None and self.lane_free(env, right):
-                return ACTIONS["LANE_RIGHT"]
-        return self.toward_speed(ego, self.cruise_speed if speed is None else min(speed, self.cruise_speed))
+        wanted = self.wanted_speed(env)
+        if overtake and not self.changing_lane(ego) and self.slow_leader(env, wanted):
+            left = self.neighbour_lanes(env)[0]
+            if left is not None and self.lane_free(env, left):
+                return ACTIONS["LANE_LEFT"]
+        return self.toward_speed(ego, wanted if speed is None else min(speed, wanted))
+
+    def slow_leader(self, env, wanted: float) -> bool:
+        """Whether a leader within ``overtake_gap`` [m] drives ``overtake_margin`` [m/s] below ``wanted``."""
+        ahead = leader(env.road, env.vehicle)
+        if ahead is None or ahead[1] > self.overtake_gap:
+            return False
+        return _along(env.vehicle.lane, ahead[0])[1] < wanted - self.overtake_margin
 
     def too_close(self, env, headway: float) -> bool:
         """Whether the leader is within ``headway`` [s] of the ego or the TTC is below ``min_ttc`` [s]."""
@@ -137,10 +170,9 @@ class PassiveEgo:
 
     @staticmethod
     def toward_speed(ego, speed: float) -> int:
-        """FASTER, SLOWER or IDLE: moves the target speed to the highest target speed <= ``speed`` [m/s]."""
+        """FASTER, SLOWER or IDLE: moves the target speed to the target speed nearest ``speed`` [m/s]."""
         speeds = np.asarray(ego.target_speeds, float)
-        allowed = speeds[speeds <= speed + 1e-6]
-        goal = allowed.max() if len(allowed) else speeds.min()
+        goal = speeds[np.argmin(np.abs(speeds - speed))]
         if ego.target_speed > goal + 1e-6:
             return ACTIONS["SLOWER"]
         if ego.target_speed < goal - 1e-6:
@@ -174,12 +206,12 @@ class PassiveEgo:
 
 
 class ReactiveEgo(PassiveEgo):
-    """Normal driving that reacts to flagged vehicles; rules in the module docstring.
+    """Normal driving that reacts to the vehicles it is warned about; rules in the module docstring.
 
     Args (besides :class:`PassiveEgo`'s):
-        react_speed: [m/s] speed cap while a vehicle is flagged.
-        react_headway: [s] time headway kept while a vehicle is flagged.
-        react_range: [m] a flagged vehicle further than this along the lane is ignored.
+        react_speed: [m/s] speed cap while reacting to a vehicle ahead or beside.
+        react_headway: [s] time headway kept while reacting.
+        react_range: [m] an alarmed vehicle further than this along the lane is ignored.
     """
 
     def __init__(
@@ -188,30 +220,42 @@ class ReactiveEgo(PassiveEgo):
         time_headway: float = 1.5,
         min_ttc: float = 4.0,
         lane_change_gap: float = 20.0,
+        overtake_gap: float = 40.0,
+        overtake_margin: float = 2.0,
         react_speed: float = 15.0,
         react_headway: float = 3.0,
         react_range: float = 120.0,
     ) -> None:
-        super().__init__(cruise_speed, time_headway, min_ttc, lane_change_gap)
+        super().__init__(cruise_speed, time_headway, min_ttc, lane_change_gap, overtake_gap, overtake_margin)
         self.react_speed = react_speed
         self.react_headway = react_headway
         self.react_range = react_range
 
-    def act(self, env, vehicle_scores: Mapping[int, float], threshold: float) -> int:
-        """The DiscreteMetaAction for this step, given ``{vehicle_id: score}`` [m] and the flag ``threshold`` [m]."""
+    def act(self, env, alarmed: Collection[int] = ()) -> int:
+        """The DiscreteMetaAction for this step, warned about the vehicles ``alarmed`` (ids)."""
         env = env.unwrapped
-        flagged = self.flagged(env, vehicle_scores, threshold)
-        if not flagged:
+        threats = self.threats(env, alarmed)
+        if not threats:
             return self.cruise(env)
-        if not self.changing_lane(env.vehicle):
-            away = self.away_lane(env, flagged)
+        ego = env.vehicle
+        nearest = min(threats, key=lambda v: float(np.linalg.norm(v.position - ego.position)))
+        if not self.changing_lane(ego):
+            away = self.away_lane(env, nearest)
             if away is not None:
                 return away
-        return self.cruise(env, speed=self.react_speed, headway=self.react_headway, keep_right=False)
+        ahead = _along(ego.lane, ego)[0] - _along(ego.lane, nearest)[0]  # [m] the ego ahead of the threat
+        if not in_lane(ego.lane, nearest.position) and abs(ahead) < LEVEL:
+            return ACTIONS["FASTER"] if ahead >= 0 else ACTIONS["SLOWER"]
+        if ahead > ego.LENGTH:
+            return self.cruise(env)
+        return self.cruise(env, speed=self.react_speed, headway=self.react_headway, overtake=False)
 
-    def flagged(self, env, vehicle_scores: Mapping[int, float], threshold: float) -> list:
-        """Road vehicles (not the ego) scored above ``threshold`` and within ``react_range`` [m] along the lane."""
+    def threats(self, env, alarmed: Collection[int]) -> list:
+        """Road vehicles (not the ego) among ``alarmed`` and within ``react_range`` [m] along the lane."""
         ego = env.vehicle
+        if not alarmed:
+            return []
+        ids = set(alarmed)
         s_ego, _ = _along(ego.lane, ego)
         return [
             v
@@ -219,20 +263,19 @@ class ReactiveEgo(PassiveEgo):
             if v is not ego
             and getattr(v, "vid", None) is not None
             and v.vid >= 0
-            and vehicle_scores.get(v.vid, -np.inf) > threshold
+            and v.vid in ids
             and abs(_along(ego.lane, v)[0] - s_ego) <= self.react_range
         ]
 
-    def away_lane(self, env, flagged: list) -> int | None:
-        """LANE_LEFT / LANE_RIGHT to the free neighbour lane furthest sideways from the nearest flagged vehicle."""
+    def away_lane(self, env, threat) -> int | None:
+        """LANE_LEFT / LANE_RIGHT to the free neighbour lane furthest sideways from ``threat``."""
         ego = env.vehicle
-        nearest = min(flagged, key=lambda v: float(np.linalg.norm(v.position - ego.position)))
-        here = abs(ego.lane.local_coordinates(nearest.position)[1])
+        here = abs(ego.lane.local_coordinates(threat.position)[1])
         best, best_dist = None, here + LATERAL_MARGIN
         for action, lane_index in zip(("LANE_LEFT", "LANE_RIGHT"), self.neighbour_lanes(env)):
             if lane_index is None:
                 continue
-            dist = abs(env.road.network.get_lane(lane_index).local_coordinates(nearest.position)[1])
+            dist = abs(env.road.network.get_lane(lane_index).local_coordinates(threat.position)[1])
             if dist >= best_dist and self.lane_free(env, lane_index):
                 best, best_dist = ACTIONS[action], dist
         return best

@@ -27,6 +27,7 @@ from types import SimpleNamespace
 import numpy as np
 
 from policies.anomalies.common import Anomaly
+from policies.behaviour import EgoPlacement
 from policies.control import speed_toward, steering_for_heading
 
 #: single-driver layouts where no vehicle follows the acting one in its lane at the start
@@ -157,6 +158,8 @@ class ErraticSpeeding(Anomaly):
 
     name = "erratic_speeding"
     layouts = ("side_by_side", "overtaken", "opposite")
+    #: closed loop: the ego follows it (the default placement), in layouts where no partner drives behind it
+    ego = EgoPlacement(layouts=("side_by_side", "opposite"))
     duration_range = (5.0, 10.0)  # [s] three to ten surges and brakings
     until_end = True
     HOLD = (0.8, 1.6)  # [s] range of the time each target speed is held

@@ -206,8 +206,11 @@ def _add_stress(sub) -> None:
     p.add_argument(
         "--closed-loop",
         action="store_true",
-        help="also run every stress episode closed loop (reactive vs passive ego) and report it",
+        help="also run the type closed loop (passive, reactive, oracle egos; --episodes per class) and report it",
     )
+    p.add_argument("--false-alarms-per-hour", type=float, default=1.0, help="with --closed-loop: alarm budget [1/h]")
+    p.add_argument("--calibration-hours", type=float, default=3.0, help="with --closed-loop: [h] of calibration")
+    p.add_argument("--normal-hours", type=float, default=2.0, help="with --closed-loop: [h] of false-alarm driving")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_stress)
 
@@ -217,10 +220,19 @@ def cmd_stress(args) -> int:
 
     if str(Path.cwd()) not in sys.path:  # plug-in modules in the current folder, as with `python -m`
         sys.path.insert(0, str(Path.cwd()))
+    sections = {}
     if args.closed_loop:
-        from saber_sim.closed_loop import register_stress_section
+        from functools import partial
 
-        register_stress_section()
+        from saber_sim.closed_loop import closed_loop_section
+
+        sections["closed_loop"] = partial(
+            closed_loop_section,
+            false_alarms_per_hour=args.false_alarms_per_hour,
+            calibration_hours=args.calibration_hours,
+            normal_hours=args.normal_hours,
+            progress=not args.no_progress,
+        )
     report = stress_test(
         args.checkpoint,
         args.anomaly,
@@ -230,79 +242,102 @@ def cmd_stress(args) -> int:
         out=args.out,
         intensity=args.intensity,
         progress=not args.no_progress,
+        sections=sections,
     )
     print(stress_markdown(report))
     if "closed_loop" in report:
-        from saber_sim.atomic import write_text
-        from saber_sim.closed_loop import closed_loop_markdown
+        from saber_sim.closed_loop_report import closed_loop_markdown, write_files
 
-        table = closed_loop_markdown(report["closed_loop"])
-        print(table)
+        print(closed_loop_markdown(report["closed_loop"]))
         if args.out:
-            write_text(Path(args.out) / "closed_loop.md", table)
+            write_files(report["closed_loop"], Path(args.out))
     if args.out:
         print(f"outputs in {args.out}")
     return 0
 
 
 def _add_closed_loop(sub) -> None:
-    p = sub.add_parser("closed-loop", help="reactive vs passive ego on seeded episodes, with the online anomaly flag")
+    from saber_sim.closed_loop import BACKGROUND_VEHICLES, RATES
+
+    p = sub.add_parser(
+        "closed-loop",
+        help="passive, reactive and oracle egos in the anomaly's way; alarms calibrated per hour of normal driving",
+    )
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--checkpoint", help="run folder or checkpoint.pt (its stored dataset config sets the scenes)")
-    src.add_argument(
-        "--model",
-        choices=("cvm",),
-        help="untrained baseline; its threshold is set on the preset's normal validation episodes",
-    )
+    src.add_argument("--model", choices=("cvm",), help="an untrained baseline instead of a trained run")
     p.add_argument("--preset", help="with --model: preset id or name (default: maad); a checkpoint brings its own")
-    p.add_argument("--episodes", type=int, default=5, help="episodes per anomaly class (default: 5)")
-    p.add_argument("--normal-episodes", type=int, default=5, help="normal episodes (default: 5)")
+    p.add_argument("--episodes", type=int, default=5, help="anomaly episodes per class (default: 5)")
+    p.add_argument(
+        "--false-alarms-per-hour",
+        type=float,
+        default=1.0,
+        help="the reactive ego's alarm budget [1/h of normal driving] (default: 1)",
+    )
+    p.add_argument(
+        "--calibration-hours",
+        type=float,
+        default=3.0,
+        help="[h] normal driving the alarms are calibrated on (default: 3; a rate R needs 3/R h)",
+    )
+    p.add_argument(
+        "--normal-hours",
+        type=float,
+        default=2.0,
+        help="[h] further normal driving the false alarms are measured on (default: 2)",
+    )
+    p.add_argument(
+        "--rates",
+        type=float,
+        nargs="+",
+        default=list(RATES),
+        metavar="R",
+        help=f"operating-curve budgets [1/h] (default: {' '.join(f'{r:g}' for r in RATES)})",
+    )
+    p.add_argument("--alarm", help="an alarm.json calibrated before for this detector and preset (reactive ego)")
     p.add_argument("--behaviours", help="comma-separated anomaly classes (default: the preset's)")
-    p.add_argument("--background-vehicles", type=int, default=4, help="normal drivers besides the scene's (default: 4)")
+    p.add_argument(
+        "--background-vehicles",
+        type=int,
+        default=BACKGROUND_VEHICLES,
+        help=f"normal drivers besides the scene's (default: {BACKGROUND_VEHICLES})",
+    )
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", help="folder for closed_loop.json and closed_loop.md")
+    p.add_argument("--workers", type=int, default=1, help="parallel processes (results identical to 1)")
+    p.add_argument("--out", help="folder for closed_loop.json, closed_loop.md, alarm.json and plots")
+    p.add_argument("--overwrite", action="store_true", help="replace --out if it is a closed-loop output")
+    p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_closed_loop)
 
 
 def cmd_closed_loop(args) -> int:
-    from policies.behaviour import get_behaviour
-    from saber_sim.atomic import write_text
-    from saber_sim.closed_loop import causal_threshold, closed_loop_eval, closed_loop_markdown
+    from saber_sim.alarms import AlarmRule
+    from saber_sim.closed_loop import closed_loop_eval
+    from saber_sim.closed_loop_report import closed_loop_markdown, write_outputs
+    from saber_sim.training import detector_and_preset
 
-    if args.checkpoint is not None:
-        if args.preset is not None:
-            raise ValueError("--preset goes with --model; a checkpoint's scenes follow its stored dataset config")
-        from saber_sim.models import detector_from_checkpoint
-        from saber_sim.stress import trained_preset
-        from saber_sim.training import load_finished_run
-
-        path, ckpt = load_finished_run(args.checkpoint)
-        preset, detector = trained_preset(ckpt, path), detector_from_checkpoint(ckpt)
-    else:
-        from saber_sim.data.presets import get_preset
-        from saber_sim.models import detector_class
-
-        preset, detector = get_preset(args.preset or "maad"), detector_class(args.model)()
+    detector, preset = detector_and_preset(args.checkpoint, args.model, args.preset)
     behaviours = [b.strip() for b in args.behaviours.split(",") if b.strip()] if args.behaviours else preset.behaviours
-    for b in behaviours:
-        get_behaviour(b)  # unknown names fail before any episode runs
-    causal_threshold(detector, preset, args.seed)  # the online score needs its own threshold
+    if args.out and Path(args.out).exists() and not args.overwrite:
+        raise FileExistsError(f"output {args.out} exists; pass --overwrite to replace it or choose another --out")
     report = closed_loop_eval(
         detector,
         preset,
         behaviours,
-        args.episodes,
-        args.normal_episodes,
+        episodes_per_class=args.episodes,
+        false_alarms_per_hour=args.false_alarms_per_hour,
+        calibration_hours=args.calibration_hours,
+        normal_hours=args.normal_hours,
         seed=args.seed,
         background_vehicles=args.background_vehicles,
+        rates=args.rates,
+        alarm=AlarmRule.load(args.alarm) if args.alarm else None,
+        workers=args.workers,
+        progress=not args.no_progress,
     )
-    table = closed_loop_markdown(report)
-    print(table)
+    print(closed_loop_markdown(report))
     if args.out:
-        out = Path(args.out)
-        out.mkdir(parents=True, exist_ok=True)
-        write_text(out / "closed_loop.json", json.dumps(report, indent=2, allow_nan=False) + "\n")
-        write_text(out / "closed_loop.md", table)
+        write_outputs(report, args.out, overwrite=args.overwrite)
         print(f"outputs in {args.out}")
     return 0
 

@@ -34,6 +34,7 @@ import gymnasium as gym
 import numpy as np
 
 from envs.road import RoadGeometry
+from saber_sim.alarms import AlarmMonitor, AlarmRule
 from saber_sim.data.recorder import Recorder, StableIds
 from saber_sim.features import FrameTensors, WindowBatch, frame_tensors, gather
 from saber_sim.lanes import BLOCK
@@ -46,11 +47,16 @@ INFO_KEYS = (
     "anomaly_score",  # AS_t, max over scored vehicles; 0.0 during warm-up
     "anomaly_warmup",  # no vehicle has T' steps yet
     "vehicle_scores",  # {vehicle_id: score} of the vehicles with T' steps
-    "anomaly_flag",  # AS_t > threshold
+    "anomaly_flag",  # AS_t > threshold (a per-frame flag)
+    "anomaly_alarm",  # some vehicle is in alarm (with an alarm rule; always False without one)
+    "anomaly_alarm_vehicles",  # sorted ids of the vehicles in alarm
+    "anomaly_alarm_raised",  # sorted ids whose alarm was raised at this step (one per event)
     "anomaly_label",  # ground truth: MAAD frame label, max over vehicles (0, 1, 2 = ignore)
     "anomaly_acting_vehicle",  # id of the vehicle giving that label, None if normal
     "anomaly_class",  # "normal" or the acting vehicle's behaviour name
 )
+#: the keys inside the one dict of ``info_key`` mode: INFO_KEYS without their "anomaly_" prefix
+DICT_KEYS = {k: k.removeprefix("anomaly_") for k in INFO_KEYS}
 _TRACKED = ("X", "C", "L", "L_mask", "label")  # per-step FrameTensors fields kept per vehicle
 
 
@@ -81,9 +87,12 @@ class AnomalyScoreWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     """Adds the detector's causal anomaly score and the step's ground truth to ``info``.
 
     Modelled on :class:`gymnasium.wrappers.RecordEpisodeStatistics`: spaces, observations and
-    rewards pass through unchanged; the keys of :data:`INFO_KEYS`, each prefixed by
-    ``prefix``, are added at every ``reset`` and ``step``. A key that ``info`` already holds is
-    never overwritten: that raises a ``KeyError`` (choose another ``prefix``).
+    rewards pass through unchanged; at every ``reset`` and ``step`` the keys of
+    :data:`INFO_KEYS`, each prefixed by ``prefix``, are added to ``info``, or, with
+    ``info_key``, one dict under that key holding them without their ``anomaly_`` prefix
+    (:data:`DICT_KEYS`; gymnasium's convention, as ``RecordEpisodeStatistics``' ``"episode"``).
+    A key that ``info`` already holds is never overwritten: that raises a ``KeyError`` (choose
+    another ``prefix`` or ``info_key``).
 
     Args:
         env: a saber-sim env, or any highway-env env whose ``unwrapped.road`` it can read.
@@ -95,6 +104,9 @@ class AnomalyScoreWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             (``env.unwrapped.vehicle``); None scores every vehicle on the road.
         block: [m] lane-node block length; the one of the detector's training data.
         score_ego: also score the controlled vehicle itself (False: an AV scoring the others).
+        alarm: an :class:`~saber_sim.alarms.AlarmRule` turning the per-vehicle scores into
+            alarms (``anomaly_alarm*`` keys); it must have been calibrated for ``detector``.
+        info_key: put everything under ``info[info_key]`` as one dict instead of flat keys.
 
     Vehicles are every vehicle of ``road.vehicles`` (the agent ego included), on a saber-sim
     road only those within ``[0, length]``; ids are :class:`~saber_sim.data.recorder.StableIds`
@@ -112,6 +124,8 @@ class AnomalyScoreWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         sensor_range: float | None = None,
         block: float = BLOCK,
         score_ego: bool = True,
+        alarm: AlarmRule | None = None,
+        info_key: str | None = None,
     ) -> None:
         gym.utils.RecordConstructorArgs.__init__(
             self,
@@ -121,6 +135,8 @@ class AnomalyScoreWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             sensor_range=sensor_range,
             block=block,
             score_ego=score_ego,
+            alarm=alarm,
+            info_key=info_key,
         )
         gym.Wrapper.__init__(self, env)
         self.detector = detector if isinstance(detector, Detector) else detector()
@@ -129,8 +145,21 @@ class AnomalyScoreWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self.threshold = self.detector.threshold_ if threshold is None else float(threshold)
         if self.threshold is None:
             raise ValueError(f"{self.detector.name} has no threshold_: pass threshold= or fit the detector first")
-        if sensor_range is not None and not sensor_range > 0:
-            raise ValueError(f"sensor_range must be > 0 [m] or None, got {sensor_range}")
+        if not np.isfinite(self.threshold):
+            raise ValueError(f"threshold must be a finite number [score units], got {self.threshold}")
+        if sensor_range is not None and not (np.isfinite(sensor_range) and sensor_range > 0):
+            raise ValueError(f"sensor_range must be a finite number > 0 [m] or None, got {sensor_range}")
+        if not (np.isfinite(block) and block > 0):
+            raise ValueError(f"block must be a finite number > 0 [m], got {block}")
+        if alarm is not None:
+            if not isinstance(alarm, AlarmRule):
+                raise TypeError(f"alarm must be a saber_sim.alarms.AlarmRule, got {type(alarm).__name__}")
+            alarm.check_for(self.detector)
+        if info_key is not None and (not isinstance(info_key, str) or not info_key):
+            raise ValueError(f"info_key must be a non-empty string or None, got {info_key!r}")
+        self.alarm = alarm
+        self.monitor = AlarmMonitor(alarm) if alarm is not None else None
+        self.info_key = info_key
         self.sensor_range = sensor_range
         self.score_ego = score_ego
         self.block = block
@@ -158,6 +187,8 @@ class AnomalyScoreWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         )
         self.tracks = {}
         self.scorer = window_scorer(self.detector)
+        if self.monitor is not None:
+            self.monitor.reset()
         self._t = 0
         return obs, self._add(info)
 
@@ -190,12 +221,18 @@ class AnomalyScoreWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         return [v for v, ok in zip(vehicles, near) if ok]
 
     def _add(self, info: dict[str, Any]) -> dict[str, Any]:
-        clash = [k for k in self.keys.values() if k in info]
+        keys = [self.info_key] if self.info_key is not None else list(self.keys.values())
+        clash = [k for k in keys if k in info]
         if clash:
             raise KeyError(
-                f"info already has {clash}; AnomalyScoreWrapper never overwrites keys: give it another prefix"
+                f"info already has {clash}; AnomalyScoreWrapper never overwrites keys: give it another "
+                + ("info_key" if self.info_key is not None else "prefix")
             )
-        info.update({self.keys[k]: v for k, v in self._observe().items()})
+        values = self._observe()
+        if self.info_key is not None:
+            info[self.info_key] = {DICT_KEYS[k]: v for k, v in values.items()}
+        else:
+            info.update({self.keys[k]: v for k, v in values.items()})
         return info
 
     def _observe(self) -> dict[str, Any]:
@@ -241,11 +278,15 @@ class AnomalyScoreWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
     def _info(self, scores: dict[int, float], label: int, acting: int | None, behaviour: str) -> dict[str, Any]:
         score = max(scores.values()) if scores else 0.0
+        alarmed, raised = self.monitor.update(scores) if self.monitor is not None else ([], [])
         return {
             "anomaly_score": score,
             "anomaly_warmup": not scores,
             "vehicle_scores": scores,
             "anomaly_flag": bool(scores) and score > self.threshold,
+            "anomaly_alarm": bool(alarmed),
+            "anomaly_alarm_vehicles": alarmed,
+            "anomaly_alarm_raised": raised,
             "anomaly_label": label,
             "anomaly_acting_vehicle": acting,
             "anomaly_class": behaviour,

@@ -7,7 +7,7 @@ seeded episodes of it mixed with normal ones from the generation config stored i
 checkpoint (so scenes follow the training distribution), scores them with the trained
 detector, unchanged, and reports the paper's metrics: AUROC, AUPR-Abnormal, AUPR-Normal,
 FPR@95%TPR and AUROC per intensity bin. Further report sections (closed-loop figures, for
-instance) plug in through :data:`REPORT_SECTIONS`.
+instance) are passed in as ``sections``.
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ import importlib
 import json
 import math
 import re
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, fields
 from pathlib import Path
 
@@ -25,7 +25,7 @@ import pandas as pd
 
 from envs.layouts import LAYOUTS
 from envs.road import RoadGeometry
-from policies.behaviour import REGISTRY, Behaviour, register
+from policies.behaviour import REGISTRY, Behaviour, EgoPlacement, register
 from policies.driver import DriverDistribution
 from saber_sim.atomic import write_text
 from saber_sim.data.generator import generate_tables
@@ -119,6 +119,18 @@ def _validated(spec: str, obj) -> type[Behaviour]:
     bad = [x for x in layouts if x not in LAYOUTS]
     if bad:
         raise ValueError(f"{spec}: unknown layouts {bad}; choose from {sorted(LAYOUTS)}")
+    placement = obj.ego
+    if not isinstance(placement, EgoPlacement):
+        raise ValueError(
+            f"{spec}: ego must be a policies.behaviour.EgoPlacement, got {placement!r}; e.g. "
+            "ego = EgoPlacement(lanes=(0,), ahead=(-40.0, -25.0)) for an ego following it"
+        )
+    off = [x for x in placement.layouts or () if x not in layouts]
+    if off:
+        raise ValueError(
+            f"{spec}: ego.layouts {off} are not among the behaviour's layouts {list(layouts)}; "
+            "choose closed-loop layouts it acts in"
+        )
     rng = obj.duration_range
     ok = (
         isinstance(rng, (tuple, list))
@@ -197,7 +209,7 @@ def episode_entropy(seed: int) -> int:
 # -- the stress test --------------------------------------------------------------------------
 @dataclass(frozen=True)
 class StressRun:
-    """A stress run's inputs and generated data, handed to each of :data:`REPORT_SECTIONS`."""
+    """A stress run's inputs and generated data, handed to each report section of :func:`stress_test`."""
 
     checkpoint: Path
     detector: Detector
@@ -208,8 +220,8 @@ class StressRun:
     scores: pd.DataFrame  # episode_id, t, score, label, behavior, intensity per frame
 
 
-#: extra report sections by key: each maps the run to a JSON-ready dict (e.g. closed-loop figures)
-REPORT_SECTIONS: dict[str, Callable[[StressRun], dict]] = {}
+#: an extra report section: maps the run to a JSON-ready dict (e.g. closed-loop figures)
+ReportSection = Callable[[StressRun], dict]
 
 
 def stress_test(
@@ -221,6 +233,7 @@ def stress_test(
     out: str | Path | None = None,
     intensity: tuple[float, float] | None = None,
     progress: bool = False,
+    sections: Mapping[str, ReportSection] | None = None,
 ) -> dict:
     """Score the run at ``checkpoint`` on new episodes of the plug-in ``behaviour_spec``; returns the report.
 
@@ -231,7 +244,7 @@ def stress_test(
     of ``seed``, and ``progress`` shows a bar over them. The report (also
     ``out/metrics.json``; ``out/metrics.md`` is :func:`stress_markdown` of it and
     ``out/scores.parquet`` the labelled frame scores) holds the paper's metrics (fractions),
-    the frame counts, the AUROC per intensity bin and one entry per :data:`REPORT_SECTIONS`.
+    the frame counts, the AUROC per intensity bin and one entry per item of ``sections``.
     """
     path, ckpt = load_finished_run(checkpoint)
     meta = ckpt.get("dataset") or {}
@@ -279,7 +292,7 @@ def stress_test(
         "per_intensity": results["intensity"][["group", "auroc", "n_abnormal"]].to_dict("records"),
     }
     stress = StressRun(path, detector, cls, preset, entropy, test, scores)
-    report.update({key: section(stress) for key, section in REPORT_SECTIONS.items()})
+    report.update({key: section(stress) for key, section in (sections or {}).items()})
     report = plain(report)
     if out is not None:
         out = Path(out)

@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 
 from saber_sim.data.io import read_dataset, read_meta
+from saber_sim.data.presets import Preset
 from saber_sim.features import FrameTensors, frame_tensors
 from saber_sim.models import detector_class, detector_from_checkpoint, load_checkpoint
 from saber_sim.models.base import Detector
@@ -127,3 +128,27 @@ def check_compatible(ckpt: dict, meta: dict, where: str | Path) -> None:
 
 def _plain(x):
     return None if x is None else float(x) if np.isfinite(x) else None
+
+
+def detector_and_preset(
+    checkpoint: str | Path | None = None, model: str | None = None, preset: str | None = None
+) -> tuple[Detector, Preset]:
+    """A finished run's detector and the generation preset stored with it, or an untrained ``model`` and ``preset``.
+
+    Exactly one of ``checkpoint`` and ``model`` is given; ``preset`` (default ``maad``) goes with
+    ``model`` only, since a checkpoint brings the preset it was trained on.
+    """
+    from saber_sim.data.presets import get_preset
+    from saber_sim.stress import trained_preset
+
+    if (checkpoint is None) == (model is None):
+        raise ValueError("give either a checkpoint (a trained run) or an untrained model, not both or neither")
+    if checkpoint is not None:
+        if preset is not None:
+            raise ValueError("--preset goes with --model; a checkpoint's scenes follow its stored dataset config")
+        path, ckpt = load_finished_run(checkpoint)
+        return detector_from_checkpoint(ckpt), trained_preset(ckpt, path)
+    cls = detector_class(model)
+    if hasattr(cls, "default_train_config"):
+        raise ValueError(f"{model} must be trained first (train.py --model {model}); pass its run as --checkpoint")
+    return cls(), get_preset(preset or "maad")

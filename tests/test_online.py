@@ -314,3 +314,49 @@ def test_score_ego_false_leaves_the_controlled_vehicle_out():
         _, _, _, _, info = env.step(1)
     others = {v.vid for v in env.unwrapped.road.vehicles if v is not ego}
     assert info["vehicle_scores"] and set(info["vehicle_scores"]) <= others
+
+
+# -- alarms and the one-dict convention ---------------------------------------------------
+def test_alarms_in_info_follow_the_rule_on_the_wrappers_own_scores():
+    from saber_sim.alarms import AlarmRule, alarm_state, cusum, fingerprint
+
+    det = CVM()
+    rule = AlarmRule(0.05, 0.1, 1.0, {"fingerprint": fingerprint(det)})
+    env = _wrapped(TRAFFIC, det, alarm=rule)
+    _, info = env.reset(seed=1)
+    infos = [info]
+    for _ in range(40):
+        infos.append(env.step(1)[4])
+    vids = sorted({v for i in infos for v in i["vehicle_scores"]})
+    scores = np.array([[i["vehicle_scores"].get(v, np.nan) for i in infos] for v in vids])
+    on, raised = alarm_state(cusum(scores, rule.reference), rule.threshold)
+    for t, i in enumerate(infos):
+        assert i["anomaly_alarm_vehicles"] == [v for k, v in enumerate(vids) if on[k, t]]
+        assert i["anomaly_alarm_raised"] == [v for k, v in enumerate(vids) if raised[k, t]]
+        assert i["anomaly_alarm"] == bool(i["anomaly_alarm_vehicles"])
+    assert any(i["anomaly_alarm"] for i in infos)  # the low rule does fire on this traffic
+    with pytest.raises(ValueError, match="calibrate one for this detector"):
+        _wrapped(TRAFFIC, CVM(window=10), alarm=rule)
+
+
+def test_without_a_rule_there_is_never_an_alarm():
+    env = _wrapped(TRAFFIC, threshold=0.0)
+    _, info = env.reset(seed=0)
+    for _ in range(WINDOW + 3):
+        assert (info["anomaly_alarm"], info["anomaly_alarm_vehicles"], info["anomaly_alarm_raised"]) == (False, [], [])
+        info = env.step(1)[4]
+
+
+def test_info_key_puts_everything_in_one_dict():
+    flat = _wrapped(TRAFFIC)
+    nested = _wrapped(TRAFFIC, info_key="anomaly")
+    _, a = flat.reset(seed=2)
+    _, b = nested.reset(seed=2)
+    for _ in range(WINDOW + 1):
+        assert not set(INFO_KEYS) & set(b) and set(b["anomaly"]) == {k.removeprefix("anomaly_") for k in INFO_KEYS}
+        assert {k.removeprefix("anomaly_"): a[k] for k in INFO_KEYS} == b["anomaly"]
+        a, b = flat.step(1)[4], nested.step(1)[4]
+    with pytest.raises(KeyError, match="give it another info_key"):
+        AnomalyScoreWrapper(nested, CVM(), threshold=1.0, info_key="anomaly").reset(seed=0)
+    with pytest.raises(ValueError, match="info_key"):
+        _wrapped(TRAFFIC, info_key="")

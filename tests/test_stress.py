@@ -31,7 +31,6 @@ from saber_sim.cli import main
 from saber_sim.data.generator import EpisodeTask, episode_tasks, generate_tables, run_episode
 from saber_sim.data.presets import PRESETS, customise, get_preset
 from saber_sim.stress import (
-    REPORT_SECTIONS,
     default_normal_episodes,
     episode_entropy,
     load_behaviour,
@@ -489,18 +488,21 @@ def test_stress_cli_on_a_saber_vae_reports_the_papers_metrics(vae_run, tmp_path,
     assert scores.loc[scores["label"] == 1, "intensity"].between(0.9, 1.0).all()
 
 
-def test_stress_runs_are_seeded_and_take_extra_report_sections(cvm_run, monkeypatch):
+def test_stress_runs_are_seeded_and_take_extra_report_sections(cvm_run):
     seen = {}
 
     def section(run) -> dict:
         seen["run"] = run
         return {"episodes": int(run.episodes["episode_id"].nunique())}
 
-    monkeypatch.setitem(REPORT_SECTIONS, "probe", section)
-    first = stress_test(cvm_run, PLUGINS["Reversing"], episodes=2, normal_episodes=1, seed=3)
+    first = stress_test(
+        cvm_run, PLUGINS["Reversing"], episodes=2, normal_episodes=1, seed=3, sections={"probe": section}
+    )
     assert first["probe"] == {"episodes": 3} and seen["run"].behaviour is Reversing
     assert seen["run"].preset.behaviours == ("reversing",) and seen["run"].entropy == episode_entropy(3)
-    again = stress_test(cvm_run, PLUGINS["Reversing"], episodes=2, normal_episodes=1, seed=3)
+    again = stress_test(
+        cvm_run, PLUGINS["Reversing"], episodes=2, normal_episodes=1, seed=3, sections={"probe": section}
+    )
     other = stress_test(cvm_run, PLUGINS["Reversing"], episodes=2, normal_episodes=1, seed=4)
     assert again == first and other["metrics"] != first["metrics"]
     assert first["generation"]["normal_episodes_default"] is False

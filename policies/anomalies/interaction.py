@@ -9,7 +9,7 @@ from __future__ import annotations
 from highway_env.road.road import LaneIndex
 
 from policies.anomalies.common import LENGTH, PartnerAnomaly, gap_along
-from policies.behaviour import register
+from policies.behaviour import EgoPlacement, register
 
 ALIGN_GAIN = 1.0  # [1/s2] pushing aside: acceleration per metre behind the partner
 ALIGN_SPEED_GAIN = 1.5  # [1/s] and per m/s slower than the partner
@@ -33,6 +33,7 @@ class PushingAside(PartnerAnomaly):
 
     name = "pushing_aside"
     layouts = ("side_by_side",)
+    ego = EgoPlacement("partner")  # the ego is the car pushed aside
     duration_range = (3.0, 5.0)  # [s] level with the partner, then about 1-2 s of squeezing
 
     @property
@@ -75,6 +76,7 @@ class Thwarting(PartnerAnomaly):
 
     name = "thwarting"
     layouts = ("overtaken",)
+    ego = EgoPlacement("partner")  # the ego is the faster car kept from overtaking
     duration_range = (3.0, 6.0)  # [s]
     latest_onset = 4.0  # [s] earliest the partner can be close behind
     reach = 20.0  # [m] the behaviour starts once the partner is this close behind (centre distance)
@@ -170,6 +172,7 @@ class AggressiveOvertaking(_CutIn):
 
     name = "aggressive_overtaking"
     layouts = ("overtake",)
+    ego = EgoPlacement("partner")  # the ego is the slower car overtaken and cut in on
     duration_range = (4.0, 7.0)  # [s] passing from 25-50 m behind takes 3-6 s
     latest_onset = 4.0  # [s] before a normal overtake of the slower partner would be over
     reach = 25.0  # [m] the behaviour starts once the partner is this close ahead (centre distance)
@@ -212,6 +215,7 @@ class AggressiveReeving(_CutIn):
 
     name = "aggressive_reeving"
     layouts = ("side_by_side",)
+    ego = EgoPlacement("partner")  # the ego is the car cut in on and braked in front of
     duration_range = (3.0, 6.0)  # [s] getting ahead takes 1-4 s
 
     @property

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from policies.anomalies.common import SINGLE_DRIVER_LAYOUTS, Anomaly
-from policies.behaviour import register
+from policies.behaviour import EgoPlacement, register
 
 
 class _Spreading(Anomaly):
@@ -36,12 +36,14 @@ class _Spreading(Anomaly):
 class RightSpreading(_Spreading):
     name = "right_spreading"
     side = +1
+    ego = EgoPlacement(lanes=(+1,), ahead=(-3.0, 3.0), layouts=("opposite",))  # level, in the lane spread into
 
 
 @register
 class LeftSpreading(_Spreading):
     name = "left_spreading"
     side = -1
+    ego = EgoPlacement(lanes=(-1,), ahead=(-3.0, 3.0), layouts=("opposite",))
 
 
 @register
@@ -58,6 +60,7 @@ class Staggering(Anomaly):
 
     name = "staggering"
     layouts = ("following", "overtake", "opposite")
+    ego = EgoPlacement(lanes=(-1, +1), ahead=(-3.0, 3.0), layouts=("opposite",))  # level, in a lane weaved into
     duration_range = (3.0, 6.0)  # [s] one to three half cycles
 
     @property

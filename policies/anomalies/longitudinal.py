@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from policies.anomalies.common import LENGTH, PartnerAnomaly
-from policies.behaviour import register
+from policies.behaviour import EgoPlacement, register
 
 GAP_GAIN = 0.6  # [1/s2] tailgating gap controller: acceleration per metre of gap error
 SPEED_GAIN = 1.2  # [1/s] and per m/s of speed difference to the leader
@@ -25,6 +25,7 @@ class Tailgating(PartnerAnomaly):
 
     name = "tailgating"
     layouts = ("following",)
+    ego = EgoPlacement("partner")  # the ego is the leader sat on
     duration_range = (8.0, 14.0)  # [s] closing up from a normal gap takes 3-6 s, then it sits on the bumper
 
     @property

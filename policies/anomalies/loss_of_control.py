@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from policies.anomalies.common import SINGLE_DRIVER_LAYOUTS, Anomaly
-from policies.behaviour import register
+from policies.behaviour import EgoPlacement, register
 from policies.control import speed_toward, steering_for_heading
 from policies.driver import OrnsteinUhlenbeck
 
@@ -28,6 +28,8 @@ class OffRoad(Anomaly):
 
     name = "off_road"
     layouts = ("following", "overtaken", "opposite")
+    #: in the lane to the right, a little ahead: the car leaving the road crosses it diagonally forward
+    ego = EgoPlacement(lanes=(+1,), ahead=(0.0, 10.0), layouts=("opposite",))
     duration_range = (3.0, 5.0)  # [s] off the paved road after 1-2 s
     until_end = True
 
@@ -69,6 +71,7 @@ class Skidding(Anomaly):
 
     name = "skidding"
     layouts = SINGLE_DRIVER_LAYOUTS
+    ego = EgoPlacement(lanes=(-1, +1), ahead=(-3.0, 3.0), layouts=("opposite",))  # level in a lane beside
     duration_range = (2.0, 4.0)  # [s] build-up 0.5 s, recovery 1 s
     RISE = 0.5  # [s] slip build-up
     RECOVERY = 1.0  # [s] slip recovery at the end (at most a third of the duration)

@@ -6,7 +6,7 @@ import numpy as np
 from highway_env.road.road import LaneIndex
 
 from policies.anomalies.common import Anomaly, free_acceleration
-from policies.behaviour import register
+from policies.behaviour import EgoPlacement, register
 from policies.control import KP_LATERAL
 
 
@@ -32,6 +32,8 @@ class WrongWay(Anomaly):
 
     name = "wrong_way"
     layouts = ("opposite_outer",)
+    #: oncoming, in the lane next to the divider the driver crosses into, about 3-6 s before they meet
+    ego = EgoPlacement(lanes=(0,), ahead=(140.0, 280.0), oncoming=True, layouts=("opposite_outer",))
     duration_range = (8.0, 16.0)  # [s] across after 1-1.5 s, then steadily against the traffic
     until_end = True
 

@@ -1,0 +1,254 @@
+"""Alarms a driver would keep on: per-vehicle CUSUM over causal scores, calibrated in alarms per hour.
+
+Rule. Each vehicle's causal scores ``s_t`` (the online wrapper's ``vehicle_scores``) feed a
+one-sided CUSUM ``S_t = max(0, S_{t-1} + s_t - reference)``, ``S = 0`` before a vehicle's first
+score and again whenever it goes unscored (it left, or its track restarted: the wrapper drops
+its buffer then). The vehicle is *in alarm* while ``S_t > threshold``. An *alarm* is raised
+when a vehicle enters that state for the first time since its ``S`` was last 0, so one
+anomalous stretch raises one alarm however long it lasts, and an alarm ends when ``S`` falls
+back below the threshold. Against a per-frame flag (``s_t`` above a quantile), accumulation
+lets a sustained moderate excess alarm while isolated spikes of normal driving do not:
+``benchmarks/closed_loop.py`` measures both rules on the same streams.
+
+Calibration. ``reference`` is the ``reference_quantile`` of all per-vehicle scores of normal
+driving, and ``threshold`` the smallest value for which that driving raises at most
+``false_alarms_per_hour * hours`` alarms (counting alarms of every vehicle). A rate needs
+enough hours to be estimated: at least ``MIN_EVENTS / rate`` (a count of 3 still has a
+relative error of about 60 %); fewer is an error that says how many are needed.
+
+An :class:`AlarmRule` is a small JSON-serialisable object: the wrapper and the closed loop take
+it as an input, and it records what it was calibrated on (detector, its fingerprint, preset,
+hours) so that it is never applied to another detector or preset by mistake.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from saber_sim.atomic import write_text
+
+FORMAT = "saber-sim-alarm-v1"
+MIN_EVENTS = 3  #: a budget needs hours * rate >= this many alarms' worth of normal driving
+REFERENCE_QUANTILE = 0.95  #: default quantile of normal scores subtracted before accumulating
+MAX_RATE = 3600.0  #: [1/h] one alarm per second is no alarm system; larger budgets are refused
+
+
+@dataclass(frozen=True)
+class AlarmRule:
+    """Per-vehicle CUSUM alarm rule (see the module docstring); scores in the detector's units."""
+
+    reference: float  #: subtracted from every score before accumulating
+    threshold: float  #: accumulated excess above which a vehicle is in alarm
+    false_alarms_per_hour: float  #: the budget it was calibrated to
+    calibration: dict[str, Any] = field(default_factory=dict)  #: detector, fingerprint, preset, hours...
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.reference) and math.isfinite(self.threshold) and self.threshold >= 0):
+            raise ValueError(
+                f"alarm rule needs a finite reference and threshold >= 0, got {self.reference}, {self.threshold}"
+            )
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"format": FORMAT, **asdict(self)}
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> AlarmRule:
+        if d.get("format") != FORMAT:
+            raise ValueError(f"not a saber-sim alarm rule (format {d.get('format')!r}, expected {FORMAT!r})")
+        return cls(
+            float(d["reference"]),
+            float(d["threshold"]),
+            float(d["false_alarms_per_hour"]),
+            dict(d.get("calibration", {})),
+        )
+
+    def save(self, path: str | Path) -> Path:
+        """Write the rule as JSON, atomically."""
+        return write_text(path, json.dumps(self.to_dict(), indent=2, allow_nan=False) + "\n")
+
+    @classmethod
+    def load(cls, path: str | Path) -> AlarmRule:
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"no alarm rule at {path}; write one with `saber-sim closed-loop --out DIR`")
+        try:
+            return cls.from_dict(json.loads(path.read_text()))
+        except (ValueError, KeyError, TypeError) as err:
+            raise ValueError(f"{path} is not a saber-sim alarm rule ({err}); calibrate a new one") from None
+
+    def check_for(self, detector, preset_id: str | None = None) -> None:
+        """ValueError unless the rule was calibrated for this detector (and preset, when given)."""
+        cal = self.calibration
+        if cal.get("fingerprint") != fingerprint(detector):
+            raise ValueError(
+                f"the alarm rule was calibrated for {cal.get('detector')!r} "
+                f"(fingerprint {str(cal.get('fingerprint'))[:12]}), not this {detector.name} "
+                f"(fingerprint {fingerprint(detector)[:12]}); calibrate one for this detector"
+            )
+        if preset_id is not None and cal.get("preset") != preset_id:
+            raise ValueError(
+                f"the alarm rule was calibrated on {cal.get('preset')!r} scenes, not {preset_id!r}; "
+                "calibrate one on this preset"
+            )
+
+
+def fingerprint(detector) -> str:
+    """sha256 of a detector's name, config and fitted state: equal for the same trained model."""
+    import pickle
+
+    state = detector.state()
+    blob = pickle.dumps(
+        (detector.name, json.dumps(detector.config_dict(), sort_keys=True, default=str), _state_bytes(state))
+    )
+    return hashlib.sha256(blob).hexdigest()
+
+
+def _state_bytes(obj: Any) -> Any:
+    if hasattr(obj, "detach"):  # a tensor, without importing torch here
+        return obj.detach().cpu().numpy().tobytes()
+    if isinstance(obj, np.ndarray):
+        return obj.tobytes()
+    if isinstance(obj, Mapping):
+        return tuple((k, _state_bytes(obj[k])) for k in sorted(obj))
+    if isinstance(obj, (list, tuple)):
+        return tuple(_state_bytes(v) for v in obj)
+    return repr(obj)
+
+
+# -- offline: streams of scores -------------------------------------------------------------
+def cusum(scores: np.ndarray, reference: float) -> np.ndarray:
+    """``S`` of every stream, ``scores`` ``(streams, steps)`` with NaN where unscored (S = 0 there)."""
+    out = np.zeros(scores.shape, float)
+    s = np.zeros(scores.shape[0], float)
+    for t in range(scores.shape[1]):
+        x = scores[:, t]
+        s = np.where(np.isnan(x), 0.0, np.maximum(0.0, s + np.nan_to_num(x) - reference))
+        out[:, t] = s
+    return out
+
+
+def alarm_state(S: np.ndarray, threshold: float) -> tuple[np.ndarray, np.ndarray]:
+    """``(in_alarm, raised)`` masks ``(streams, steps)``: above the threshold, and the steps an alarm is raised.
+
+    An alarm is raised on entering the state when ``S`` has been 0 since the previous alarm.
+    """
+    on = S > threshold
+    raised = np.zeros_like(on)
+    armed = np.ones(S.shape[0], bool)
+    for t in range(S.shape[1]):
+        raised[:, t] = on[:, t] & armed
+        armed = np.where(raised[:, t], False, armed | (S[:, t] == 0.0))
+    return on, raised
+
+
+def count_alarms(S: np.ndarray, threshold: float) -> int:
+    """Alarms the streams raise: excursions of ``S`` above 0 whose peak exceeds ``threshold``."""
+    return int(np.sum(excursion_peaks(S) > threshold))
+
+
+def excursion_peaks(S: np.ndarray) -> np.ndarray:
+    """The peak of every excursion (maximal run of ``S > 0``) of every stream."""
+    pos = S > 0
+    padded = np.pad(pos, ((0, 0), (1, 1)))
+    d = np.diff(padded.astype(np.int8), axis=1)
+    starts, ends = np.nonzero(d == 1), np.nonzero(d == -1)
+    flat = S.ravel()
+    width = S.shape[1]
+    peaks = [flat[r * width + a : r * width + b].max() for r, a, b in zip(starts[0], starts[1], ends[1])]
+    return np.asarray(peaks, float)
+
+
+def needed_hours(rate: float) -> float:
+    """[h] of normal driving needed to calibrate ``rate`` alarms per hour."""
+    return MIN_EVENTS / rate
+
+
+def check_rate(rate: float) -> float:
+    """``rate`` [1/h] as a float, or a ValueError naming the valid range."""
+    rate = float(rate)
+    if not (math.isfinite(rate) and 0.0 < rate <= MAX_RATE):
+        raise ValueError(f"--false-alarms-per-hour must be a number in (0, {MAX_RATE:g}], got {rate}")
+    return rate
+
+
+def calibrate(
+    scores: np.ndarray,
+    hours: float,
+    rate: float,
+    reference_quantile: float = REFERENCE_QUANTILE,
+    reference: float | None = None,
+    calibration: Mapping[str, Any] | None = None,
+) -> AlarmRule:
+    """The rule that raises at most ``rate`` alarms per hour on normal ``scores`` ``(streams, steps)``.
+
+    ``hours`` [h] is how much driving the streams cover; ``reference`` overrides the quantile.
+    ``calibration`` (what the streams came from) is stored in the rule with the hours and counts.
+    """
+    rate = check_rate(rate)
+    if hours * rate < MIN_EVENTS:
+        raise ValueError(
+            f"{rate:g} false alarms per hour needs at least {needed_hours(rate):.3g} h of normal "
+            f"driving to calibrate, got {hours:.3g} h; raise the calibration hours or the rate"
+        )
+    finite = scores[np.isfinite(scores)]
+    if not len(finite):
+        raise ValueError("no scored steps in the normal driving: episodes shorter than the detector's window?")
+    quantile = reference_quantile if reference is None else None
+    if reference is None:
+        if not 0.0 < reference_quantile < 1.0:
+            raise ValueError(f"reference_quantile must be in (0, 1), got {reference_quantile}")
+        reference = float(np.quantile(finite, reference_quantile))
+    peaks = np.sort(excursion_peaks(cusum(scores, reference)))[::-1]
+    allowed = int(math.floor(rate * hours))
+    threshold = float(peaks[allowed]) if allowed < len(peaks) else 0.0
+    raised = int(np.sum(peaks > threshold))
+    info = {
+        **(calibration or {}),
+        "hours": float(hours),
+        "alarms": raised,
+        "measured_rate": raised / hours,
+        "reference_quantile": quantile,
+    }
+    return AlarmRule(float(reference), threshold, rate, info)
+
+
+# -- online ---------------------------------------------------------------------------------
+class AlarmMonitor:
+    """The rule applied step by step to ``{vehicle_id: score}`` (the wrapper's ``vehicle_scores``)."""
+
+    def __init__(self, rule: AlarmRule) -> None:
+        self.rule = rule
+        self.S: dict[int, float] = {}
+        self.armed: dict[int, bool] = {}
+
+    def reset(self) -> None:
+        self.S, self.armed = {}, {}
+
+    def update(self, scores: Mapping[int, float]) -> tuple[list[int], list[int]]:
+        """``(in_alarm, raised)``: sorted ids in alarm after this step, and those whose alarm starts now.
+
+        A vehicle without a score this step is forgotten (S = 0 when it is next scored).
+        """
+        k, h = self.rule.reference, self.rule.threshold
+        S, armed, on, raised = {}, {}, [], []
+        for vid, x in scores.items():
+            s = max(0.0, self.S.get(vid, 0.0) + float(x) - k)
+            was_armed = self.armed.get(vid, True)
+            S[vid] = s
+            if s > h:
+                on.append(vid)
+                if was_armed:
+                    raised.append(vid)
+                armed[vid] = False
+            else:
+                armed[vid] = was_armed or s == 0.0
+        self.S, self.armed = S, armed
+        return sorted(on), sorted(raised)
