@@ -97,10 +97,14 @@ class Episode:
 
 @dataclass(frozen=True)
 class Setup:
-    """What every drive of a run shares (picklable: sent to worker processes)."""
+    """What every drive of a run shares (picklable: sent to worker processes).
+
+    Passive drives are scored by every one of ``detectors`` (they do not depend on any), so
+    detectors compared on the same episodes share them.
+    """
 
     preset: Preset
-    detector: Detector
+    detectors: tuple[Detector, ...]
     background_vehicles: int = BACKGROUND_VEHICLES
 
     def env_config(self) -> dict:
@@ -279,23 +283,23 @@ def _recorder(setup: Setup) -> Callable[[DividedHighwayEnv], Recorder]:
 
 
 def run_passive(setup: Setup, episodes: Sequence[Episode]) -> list[dict]:
-    """Passive drives of ``episodes`` with their causal per-vehicle scores (``scores`` of each record)."""
+    """Passive drives of ``episodes``; ``scores`` of each record: its causal per-vehicle scores by each detector."""
     env = DividedHighwayEnv(config=setup.env_config())
     out = []
     for ep in episodes:
         rec = drive(env, PassiveEgo(), ep, _no_warning, _recorder(setup))
         table = rec.pop("table")
-        rec["scores"] = _scores(setup, table)
+        rec["scores"] = [_scores(det, setup.preset, table) for det in setup.detectors]
         out.append(rec)
     env.close()
     return out
 
 
-def _scores(setup: Setup, table: pd.DataFrame | None) -> pd.DataFrame:
+def _scores(detector: Detector, preset: Preset, table: pd.DataFrame | None) -> pd.DataFrame:
     """``t, vehicle_id, score, label`` of one drive: causal scores, NaN before a vehicle's window is full."""
     if table is None:
         return pd.DataFrame({"t": [], "vehicle_id": [], "score": [], "label": []})
-    _, vehicles = score_table(setup.detector, table, setup.preset.dt, causal=True)
+    _, vehicles = score_table(detector, table, preset.dt, causal=True)
     labels = table[["t", "vehicle_id", "label"]]
     return vehicles[["t", "vehicle_id", "score"]].merge(labels, on=["t", "vehicle_id"], how="left")
 
@@ -310,11 +314,13 @@ def run_oracle(setup: Setup, episodes: Sequence[Episode]) -> list[dict]:
     return out
 
 
-def run_reactive(setup: Setup, episodes: Sequence[Episode], rule: AlarmRule, flag_threshold: float) -> list[dict]:
-    """Online drives of ``episodes`` by the reactive ego, warned by ``rule``'s alarms."""
+def run_reactive(
+    setup: Setup, episodes: Sequence[Episode], which: int, rule: AlarmRule, flag_threshold: float
+) -> list[dict]:
+    """Online drives of ``episodes`` by the reactive ego, warned by ``rule``'s alarms on detector ``which``."""
     wrapper = AnomalyScoreWrapper(
         DividedHighwayEnv(config=setup.env_config()),
-        setup.detector,
+        setup.detectors[which],
         threshold=flag_threshold,
         block=setup.preset.block,
         score_ego=False,
@@ -368,12 +374,13 @@ def run_all(
 
 
 # -- streams and alarms -------------------------------------------------------------------------
-def streams(records: Sequence[dict], acting_only: bool = False) -> tuple[np.ndarray, np.ndarray]:
-    """``(scores, labels)`` ``(streams, steps)``: one row per (drive, vehicle), NaN / -1 where absent."""
+def streams(records: Sequence[dict], which: int = 0, acting_only: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """``(scores, labels)`` ``(streams, steps)`` of detector ``which``: one row per (drive, vehicle), NaN / -1 where
+    absent."""
     rows_s, rows_l = [], []
     width = max((r["steps"] for r in records), default=0)
     for r in records:
-        df = r["scores"]
+        df = r["scores"][which]
         if acting_only:
             df = df[df["vehicle_id"] == 0]
         for _, g in df.groupby("vehicle_id", sort=True):
@@ -391,11 +398,11 @@ def hours_of(records: Sequence[dict]) -> float:
     return float(sum(r["hours"] for r in records))
 
 
-def detections(records: Sequence[dict], rule: AlarmRule, dt: float) -> list[float | None]:
-    """Per anomaly drive (in order): the detection delay [s] under ``rule``, None when missed or not started."""
+def detections(records: Sequence[dict], rule: AlarmRule, dt: float, which: int = 0) -> list[float | None]:
+    """Per anomaly drive (in order): detector ``which``'s delay [s] under ``rule``; None: missed, or not started."""
     out = []
     for r in records:
-        scores, labels = streams([r], acting_only=True)
+        scores, labels = streams([r], which, acting_only=True)
         if not r["started"] or not len(scores):
             out.append(None)
             continue
@@ -405,21 +412,22 @@ def detections(records: Sequence[dict], rule: AlarmRule, dt: float) -> list[floa
     return out
 
 
-def count_alarms(records: Sequence[dict], rule: AlarmRule) -> int:
-    """Alarms ``rule`` raises over every vehicle of ``records``."""
-    scores, _ = streams(records)
+def count_alarms(records: Sequence[dict], rule: AlarmRule, which: int = 0) -> int:
+    """Alarms ``rule`` raises on detector ``which``'s scores over every vehicle of ``records``."""
+    scores, _ = streams(records, which)
     return _count_alarms(cusum(scores, rule.reference), rule.threshold)
 
 
 def calibrate_rules(
-    setup: Setup, calibration: Sequence[dict], rates: Sequence[float], seed: int, behaviours: Sequence[str]
+    setup: Setup, which: int, calibration: Sequence[dict], rates: Sequence[float], seed: int, behaviours: Sequence[str]
 ) -> dict[float, AlarmRule | None]:
-    """One rule per rate (None where the calibration hours are too few), all sharing one reference."""
-    scores, _ = streams(calibration)
+    """Detector ``which``'s rule per rate (None where the calibration hours are too few), sharing one reference."""
+    scores, _ = streams(calibration, which)
     hours = hours_of(calibration)
+    detector = setup.detectors[which]
     info = {
-        "detector": setup.detector.name,
-        "fingerprint": fingerprint(setup.detector),
+        "detector": detector.name,
+        "fingerprint": fingerprint(detector),
         "preset": setup.preset.id,
         "seed": seed,
         "episodes": len(calibration),
@@ -438,18 +446,32 @@ def calibrate_rules(
     }
 
 
-def flag_threshold(detector: Detector, calibration: Sequence[dict]) -> float:
+def flag_threshold(detector: Detector, calibration: Sequence[dict], which: int) -> float:
     """The per-frame flag's threshold: ``detector.threshold_`` or, untrained, the normal frames' quantile."""
     if detector.threshold_ is not None:
         return float(detector.threshold_)
-    frames = pd.concat([r["scores"].assign(drive=i) for i, r in enumerate(calibration)])
+    frames = pd.concat([r["scores"][which].assign(drive=i) for i, r in enumerate(calibration)])
     s = frames.groupby(["drive", "t"])["score"].max().dropna().to_numpy(float)
     return float(np.quantile(s, 1.0 - detector.false_alarm_rate))
 
 
 # -- the evaluation -------------------------------------------------------------------------------
 def closed_loop_eval(
-    detector: Detector,
+    detector: Detector, preset: Preset, behaviours: Sequence[str], *, alarm: AlarmRule | None = None, **options
+) -> dict:
+    """Calibrate the alarms, drive every episode with the three egos, and return the JSON-ready report.
+
+    ``alarm`` (a rule calibrated before, e.g. loaded from ``alarm.json``) replaces the
+    calibration at ``false_alarms_per_hour`` for the reactive ego; the operating curve is always
+    calibrated here. ``options``: those of :func:`closed_loop_compare`.
+    """
+    if alarm is not None:
+        alarm.check_for(detector, preset.id)
+    return closed_loop_compare([detector], preset, behaviours, alarms=[alarm], **options)[0]
+
+
+def closed_loop_compare(
+    detectors: Sequence[Detector],
     preset: Preset,
     behaviours: Sequence[str],
     episodes_per_class: int = 5,
@@ -459,16 +481,15 @@ def closed_loop_eval(
     seed: int = 0,
     background_vehicles: int = BACKGROUND_VEHICLES,
     rates: Sequence[float] = RATES,
-    alarm: AlarmRule | None = None,
+    alarms: Sequence[AlarmRule | None] | None = None,
     workers: int = 1,
     progress: bool = False,
-) -> dict:
-    """Calibrate the alarms, drive every episode with the three egos, and return the JSON-ready report.
+) -> list[dict]:
+    """:func:`closed_loop_eval` of several detectors on the same episodes: one report per detector.
 
-    ``alarm`` (a rule calibrated before, e.g. loaded from ``alarm.json``) replaces the
-    calibration at ``false_alarms_per_hour`` for the reactive ego; the operating curve is always
-    calibrated here. Definitions in the module docstring; the report is built by
-    :func:`saber_sim.closed_loop_report.report`.
+    The passive, oracle, normal and calibration drives are shared; each detector gets its own
+    calibration, operating curve and reactive drives. Definitions in the module docstring; each
+    report is built by :func:`saber_sim.closed_loop_report.report`.
     """
     from saber_sim.closed_loop_report import report
 
@@ -478,30 +499,42 @@ def closed_loop_eval(
             raise ValueError(f"{name} must be a number > 0, got {value}")
     if episodes_per_class < 1:
         raise ValueError(f"episodes per class must be >= 1, got {episodes_per_class}")
-    if calibration_hours * rate < MIN_EVENTS and alarm is None:
+    alarms = list(alarms) if alarms is not None else [None] * len(detectors)
+    if calibration_hours * rate < MIN_EVENTS and any(a is None for a in alarms):
         raise ValueError(
             f"{rate:g} false alarms per hour needs at least {MIN_EVENTS / rate:.3g} h of calibration "
             f"driving, got {calibration_hours:g} h; raise --calibration-hours or the rate"
         )
-    if alarm is not None:
-        alarm.check_for(detector, preset.id)
     behaviours = [get_behaviour(b).name for b in behaviours]
-    setup = Setup(preset, detector, background_vehicles)
+    setup = Setup(preset, tuple(detectors), background_vehicles)
     rates = sorted({*map(check_rate, rates), rate})
     anomaly = plan(preset, behaviours, episodes_per_class, 0.0, seed, "anomaly")
-    normal = plan(preset, behaviours, 0, normal_hours, seed, "normal")
-    cal = plan(preset, behaviours, 0, calibration_hours, seed, "calibration")
-    drives = {"calibration": run_all("passive", setup, cal, workers, progress=progress)}
-    rules = calibrate_rules(setup, drives["calibration"], rates, seed, behaviours)
-    reactive_rule = alarm if alarm is not None else rules[rate]
-    threshold = flag_threshold(detector, drives["calibration"])
-    drives["normal"] = run_all("passive", setup, normal, workers, progress=progress)
-    drives["passive"] = run_all("passive", setup, anomaly, workers, progress=progress)
-    drives["oracle"] = run_all("oracle", setup, anomaly, workers, progress=progress)
-    drives["reactive"] = run_all(
-        "reactive", setup, anomaly, workers, extra=(reactive_rule, threshold), progress=progress
+    shared = {
+        "calibration": run_all(
+            "passive",
+            setup,
+            plan(preset, behaviours, 0, calibration_hours, seed, "calibration"),
+            workers,
+            progress=progress,
+        )
+    }
+    shared["normal"] = run_all(
+        "passive", setup, plan(preset, behaviours, 0, normal_hours, seed, "normal"), workers, progress=progress
     )
-    return report(setup, behaviours, drives, rules, reactive_rule, rate, seed, episodes_per_class)
+    shared["passive"] = run_all("passive", setup, anomaly, workers, progress=progress)
+    shared["oracle"] = run_all("oracle", setup, anomaly, workers, progress=progress)
+    reports = []
+    for which, (detector, alarm) in enumerate(zip(detectors, alarms)):
+        rules = calibrate_rules(setup, which, shared["calibration"], rates, seed, behaviours)
+        rule = alarm if alarm is not None else rules[rate]
+        threshold = flag_threshold(detector, shared["calibration"], which)
+        reactive = run_all("reactive", setup, anomaly, workers, extra=(which, rule, threshold), progress=progress)
+        reports.append(
+            report(
+                setup, which, behaviours, {**shared, "reactive": reactive}, rules, rule, rate, seed, episodes_per_class
+            )
+        )
+    return reports
 
 
 def closed_loop_section(run, **options) -> dict:
@@ -512,5 +545,10 @@ def closed_loop_section(run, **options) -> dict:
     as the seed; ``options`` go to :func:`closed_loop_eval`.
     """
     return closed_loop_eval(
-        run.detector, run.preset, (run.behaviour.name,), run.preset.test_per_class, seed=run.entropy, **options
+        run.detector,
+        run.preset,
+        (run.behaviour.name,),
+        episodes_per_class=run.preset.test_per_class,
+        seed=run.entropy,
+        **options,
     )

@@ -23,6 +23,7 @@ DANGER_TTC = (1.0, 0.5)  #: or its min TTC is below 1 s [s] in at least half the
 
 def report(
     setup: Setup,
+    which: int,
     behaviours: Sequence[str],
     drives: Mapping[str, list[dict]],
     rules: Mapping[float, AlarmRule | None],
@@ -31,7 +32,7 @@ def report(
     seed: int,
     episodes_per_class: int,
 ) -> dict:
-    """The JSON-ready closed-loop report (see :func:`saber_sim.closed_loop.closed_loop_eval`)."""
+    """The JSON-ready closed-loop report of detector ``which`` (see :func:`saber_sim.closed_loop.closed_loop_eval`)."""
     dt = setup.preset.dt
     normal_hours = hours_of(drives["normal"])
     curve = []
@@ -47,17 +48,17 @@ def report(
                 }
             )
             continue
-        delays = detections(drives["passive"], rule, dt)
+        delays = detections(drives["passive"], rule, dt, which)
         curve.append(
             {
                 "false_alarms_per_hour": r,
-                "measured_false_alarms_per_hour": count_alarms(drives["normal"], rule) / normal_hours,
+                "measured_false_alarms_per_hour": count_alarms(drives["normal"], rule, which) / normal_hours,
                 **_detection(drives["passive"], delays),
                 "reference": rule.reference,
                 "threshold": rule.threshold,
             }
         )
-    passive_delays = detections(drives["passive"], reactive_rule, dt)
+    passive_delays = detections(drives["passive"], reactive_rule, dt, which)
     classes = {b: _class_summary(drives, passive_delays, b) for b in behaviours}
     overall = _class_summary(drives, passive_delays, None)
     dangerous = [b for b, c in classes.items() if _dangerous(c["passive"])]
@@ -65,7 +66,7 @@ def report(
     return plain(
         {
             "format": FORMAT,
-            "model": setup.detector.name,
+            "model": setup.detectors[which].name,
             "preset": setup.preset.id,
             "seed": seed,
             "background_vehicles": setup.background_vehicles,
@@ -76,7 +77,7 @@ def report(
             "normal": {
                 "episodes": len(drives["normal"]),
                 "hours": normal_hours,
-                "false_alarms_per_hour": count_alarms(drives["normal"], reactive_rule) / normal_hours,
+                "false_alarms_per_hour": count_alarms(drives["normal"], reactive_rule, which) / normal_hours,
             },
             "operating_curve": curve,
             "classes": classes,

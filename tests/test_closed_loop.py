@@ -135,13 +135,13 @@ def _closest_approach(setup: Setup, episode, severe: bool = True) -> float:
 @pytest.mark.parametrize("behaviour", MAAD_CLASSES)
 def test_every_class_puts_its_acting_vehicle_in_the_way_of_a_passive_ego(behaviour):
     """Severe episodes: the acting vehicle comes within two and a half car lengths of the ego after onset."""
-    setup = Setup(get_preset("maad"), CVM(), background_vehicles=0)
+    setup = Setup(get_preset("maad"), (CVM(),), background_vehicles=0)
     episodes = plan(setup.preset, [behaviour], 2, 0.0, 1, "anomaly")
     assert min(_closest_approach(setup, ep) for ep in episodes) < 2.5 * Vehicle.LENGTH
 
 
 def test_partner_placement_makes_the_ego_the_victim():
-    setup = Setup(get_preset("maad"), CVM(), background_vehicles=0)
+    setup = Setup(get_preset("maad"), (CVM(),), background_vehicles=0)
     ep = plan(setup.preset, ["pushing_aside"], 1, 0.0, 0, "anomaly")[0]
     env = DividedHighwayEnv(config=setup.env_config())
     env.reset(seed=ep.env_seed, options={"config": _env_config(ep)})
@@ -151,7 +151,7 @@ def test_partner_placement_makes_the_ego_the_victim():
 
 
 def test_a_placement_that_cannot_be_honoured_is_a_clear_error():
-    setup = Setup(get_preset("maad"), CVM(), background_vehicles=0)
+    setup = Setup(get_preset("maad"), (CVM(),), background_vehicles=0)
     ep = plan(setup.preset, ["skidding"], 1, 0.0, 0, "anomaly")[0]
     config = copy.deepcopy(_env_config(ep))
     config["scene"]["ego_placement"] = EgoPlacement(ahead=(5000.0, 6000.0)).to_dict()
@@ -161,7 +161,7 @@ def test_a_placement_that_cannot_be_honoured_is_a_clear_error():
 
 
 def test_oracle_is_warned_about_the_acting_vehicle_from_onset_on():
-    setup = Setup(get_preset("maad"), CVM(), background_vehicles=1)
+    setup = Setup(get_preset("maad"), (CVM(),), background_vehicles=1)
     ep = plan(setup.preset, ["wrong_way"], 1, 0.0, 0, "anomaly")[0]
     seen = []
 
@@ -179,13 +179,13 @@ def test_oracle_is_warned_about_the_acting_vehicle_from_onset_on():
 
 def test_the_offline_passive_drive_equals_the_online_one():
     """Same episode, passive ego: the recorded drive's causal scores equal the wrapper's, step for step."""
-    setup = Setup(get_preset("maad"), CVM(), background_vehicles=2)
+    setup = Setup(get_preset("maad"), (CVM(),), background_vehicles=2)
     ep = plan(setup.preset, ["staggering"], 1, 0.0, 2, "anomaly")[0]
     env = DividedHighwayEnv(config=setup.env_config())
     offline = drive(env, PassiveEgo(), ep, lambda env: set(), lambda env: _rec(env, setup))
-    _, vehicles = score_table(setup.detector, offline["table"], setup.preset.dt, causal=True)
+    _, vehicles = score_table(setup.detectors[0], offline["table"], setup.preset.dt, causal=True)
     wrapper = AnomalyScoreWrapper(
-        DividedHighwayEnv(config=setup.env_config()), setup.detector, threshold=1.0, score_ego=False
+        DividedHighwayEnv(config=setup.env_config()), setup.detectors[0], threshold=1.0, score_ego=False
     )
     online = []
     _, info = wrapper.reset(seed=ep.env_seed, options={"config": _env_config(ep)})
