@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from saber_sim.alarms import calibrate, check_rate, count_alarms, cusum
+from saber_sim.alarms import calibrate, check_rate
 from saber_sim.closed_loop import (
     RATES,
     Setup,
@@ -63,18 +63,6 @@ def calibrate_frame_flag(scores: np.ndarray, hours: float, rate: float) -> float
         mid = (lo + hi) / 2
         lo, hi = (mid, hi) if frame_alarms(scores, mid)[1] > allowed else (lo, mid)
     return hi
-
-
-def frame_detections(records: list[dict], tau: float, dt: float, which: int) -> list[float | None]:
-    out = []
-    for r in records:
-        scores, labels = streams([r], which, acting_only=True)
-        if not r["started"] or not len(scores):
-            out.append(None)
-            continue
-        hit = np.nonzero(frame_alarms(scores, tau)[0][0] & (labels[0] > 0))[0]
-        out.append(max(0.0, hit[0] * dt - r["onset"]) if len(hit) else None)
-    return out
 
 
 def summary(records: list[dict], delays: list[float | None]) -> tuple[float, float]:
@@ -121,12 +109,12 @@ def compare_rules(setup: Setup, args) -> None:
                 continue
             for q in QUANTILES:
                 rule = calibrate(cal_s, h_cal, rate, reference_quantile=q)
-                fa = count_alarms(cusum(norm_s, rule.reference), rule.threshold) / h_norm
-                d, delay = summary(anomaly, detections(anomaly, rule, dt, which))
+                fa = rule.count(norm_s) / h_norm
+                d, delay = summary(anomaly, detections(anomaly, rule.in_alarm, dt, which))
                 print(f"| {det.name} | {rate:g} | CUSUM, reference q{q:g} | {fa:.2f} | {100 * d:.1f} | {delay:.2f} |")
             tau = calibrate_frame_flag(cal_s, h_cal, rate)
             fa = frame_alarms(norm_s, tau)[1] / h_norm
-            d, delay = summary(anomaly, frame_detections(anomaly, tau, dt, which))
+            d, delay = summary(anomaly, detections(anomaly, lambda s, tau=tau: frame_alarms(s, tau)[0], dt, which))
             print(f"| {det.name} | {rate:g} | per-frame flag | {fa:.2f} | {100 * d:.1f} | {delay:.2f} |")
 
 

@@ -208,25 +208,16 @@ class PassiveEgo:
 class ReactiveEgo(PassiveEgo):
     """Normal driving that reacts to the vehicles it is warned about; rules in the module docstring.
 
-    Args (besides :class:`PassiveEgo`'s):
+    Args (``driving``: :class:`PassiveEgo`'s, as keywords):
         react_speed: [m/s] speed cap while reacting to a vehicle ahead or beside.
         react_headway: [s] time headway kept while reacting.
         react_range: [m] an alarmed vehicle further than this along the lane is ignored.
     """
 
     def __init__(
-        self,
-        cruise_speed: float = 25.0,
-        time_headway: float = 1.5,
-        min_ttc: float = 4.0,
-        lane_change_gap: float = 20.0,
-        overtake_gap: float = 40.0,
-        overtake_margin: float = 2.0,
-        react_speed: float = 15.0,
-        react_headway: float = 3.0,
-        react_range: float = 120.0,
+        self, react_speed: float = 15.0, react_headway: float = 3.0, react_range: float = 120.0, **driving: float
     ) -> None:
-        super().__init__(cruise_speed, time_headway, min_ttc, lane_change_gap, overtake_gap, overtake_margin)
+        super().__init__(**driving)
         self.react_speed = react_speed
         self.react_headway = react_headway
         self.react_range = react_range

@@ -84,6 +84,14 @@ class AlarmRule:
         except (ValueError, KeyError, TypeError) as err:
             raise ValueError(f"{path} is not a saber-sim alarm rule ({err}); calibrate a new one") from None
 
+    def in_alarm(self, scores: np.ndarray) -> np.ndarray:
+        """``(streams, steps)`` whether each vehicle is in alarm, for scores ``(streams, steps)`` (NaN: unscored)."""
+        return alarm_state(cusum(scores, self.reference), self.threshold)[0]
+
+    def count(self, scores: np.ndarray) -> int:
+        """Alarms raised over the streams ``scores`` ``(streams, steps)``."""
+        return count_alarms(cusum(scores, self.reference), self.threshold)
+
     def check_for(self, detector, preset_id: str | None = None) -> None:
         """ValueError unless the rule was calibrated for this detector (and preset, when given)."""
         cal = self.calibration

@@ -59,8 +59,7 @@ from tqdm.auto import tqdm
 from envs.divided_highway import DividedHighwayEnv
 from policies.behaviour import NORMAL, Behaviour, get_behaviour
 from policies.ego import TARGET_SPEEDS, PassiveEgo, ReactiveEgo
-from saber_sim.alarms import MIN_EVENTS, AlarmRule, alarm_state, calibrate, check_rate, cusum, fingerprint
-from saber_sim.alarms import count_alarms as _count_alarms
+from saber_sim.alarms import MIN_EVENTS, AlarmRule, calibrate, check_rate, fingerprint
 from saber_sim.data.generator import base_config
 from saber_sim.data.presets import Preset
 from saber_sim.data.recorder import Recorder
@@ -398,24 +397,28 @@ def hours_of(records: Sequence[dict]) -> float:
     return float(sum(r["hours"] for r in records))
 
 
-def detections(records: Sequence[dict], rule: AlarmRule, dt: float, which: int = 0) -> list[float | None]:
-    """Per anomaly drive (in order): detector ``which``'s delay [s] under ``rule``; None: missed, or not started."""
+def detections(
+    records: Sequence[dict], in_alarm: Callable[[np.ndarray], np.ndarray], dt: float, which: int = 0
+) -> list[float | None]:
+    """Per anomaly drive (in order): the detection delay [s]; None: missed, or the behaviour never started.
+
+    ``in_alarm`` maps detector ``which``'s scores ``(1, steps)`` of the acting vehicle to whether
+    it is in alarm at each step (:meth:`AlarmRule.in_alarm`, or any other alarm rule).
+    """
     out = []
     for r in records:
         scores, labels = streams([r], which, acting_only=True)
         if not r["started"] or not len(scores):
             out.append(None)
             continue
-        on, _ = alarm_state(cusum(scores, rule.reference), rule.threshold)
-        hit = np.nonzero(on[0] & (labels[0] != NORMAL) & (labels[0] >= 0))[0]
+        hit = np.nonzero(in_alarm(scores)[0] & (labels[0] != NORMAL) & (labels[0] >= 0))[0]
         out.append(max(0.0, hit[0] * dt - r["onset"]) if len(hit) else None)
     return out
 
 
 def count_alarms(records: Sequence[dict], rule: AlarmRule, which: int = 0) -> int:
     """Alarms ``rule`` raises on detector ``which``'s scores over every vehicle of ``records``."""
-    scores, _ = streams(records, which)
-    return _count_alarms(cusum(scores, rule.reference), rule.threshold)
+    return rule.count(streams(records, which)[0])
 
 
 def calibrate_rules(

@@ -48,7 +48,7 @@ def report(
                 }
             )
             continue
-        delays = detections(drives["passive"], rule, dt, which)
+        delays = detections(drives["passive"], rule.in_alarm, dt, which)
         curve.append(
             {
                 "false_alarms_per_hour": r,
@@ -58,7 +58,7 @@ def report(
                 "threshold": rule.threshold,
             }
         )
-    passive_delays = detections(drives["passive"], reactive_rule, dt, which)
+    passive_delays = detections(drives["passive"], reactive_rule.in_alarm, dt, which)
     classes = {b: _class_summary(drives, passive_delays, b) for b in behaviours}
     overall = _class_summary(drives, passive_delays, None)
     dangerous = [b for b, c in classes.items() if _dangerous(c["passive"])]
