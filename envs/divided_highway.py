@@ -25,8 +25,9 @@ from dataclasses import asdict
 import numpy as np
 from highway_env import utils
 from highway_env.envs.common.abstract import AbstractEnv
-from highway_env.road.road import Road
+from highway_env.road.road import Road, RoadNetwork
 
+from envs.indexed_road import IndexedNetwork, IndexedRoad
 from envs.layouts import NORMAL_LAYOUTS, Slot, get_layout
 from envs.placement import EgoSpot, partner_spot, subject_spot, subject_with_lane
 from envs.road import RoadGeometry, build_network, edge_of
@@ -64,6 +65,7 @@ class DividedHighwayEnv(AbstractEnv):
                 "background_vehicles": 0,  # extra normal drivers on both carriageways
                 "background_range": 400.0,  # [m] from each carriageway's start where they spawn
                 "ego": "driver",  # "driver" or "agent" (see the module docstring)
+                "indexed_road": True,  # envs.indexed_road (same trajectories, faster); False: highway-env's Road
                 "collision_reward": -1.0,
                 "reward_speed_range": [20, 30],  # [m/s]
                 "screen_width": 900,  # [px]
@@ -84,8 +86,9 @@ class DividedHighwayEnv(AbstractEnv):
         self._create_vehicles()
 
     def _create_road(self) -> None:
-        self.road = Road(
-            network=build_network(self.geometry),
+        indexed = self.config["indexed_road"]
+        self.road = (IndexedRoad if indexed else Road)(
+            network=build_network(self.geometry, IndexedNetwork if indexed else RoadNetwork),
             np_random=self.np_random,
             record_history=self.config["show_trajectories"],
         )

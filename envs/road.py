@@ -69,9 +69,9 @@ def edge_of(direction: int) -> tuple[str, str]:
     return EASTBOUND if direction > 0 else WESTBOUND
 
 
-def build_network(geometry: RoadGeometry) -> RoadNetwork:
+def build_network(geometry: RoadGeometry, network_class: type[RoadNetwork] = RoadNetwork) -> RoadNetwork:
     """The lane graph: one directed edge per carriageway, lanes numbered from the divider out."""
-    net = RoadNetwork()
+    net = network_class()
     n = geometry.lanes_per_direction
     c, s, none = LineType.CONTINUOUS_LINE, LineType.STRIPED, LineType.NONE
     for direction in (+1, -1):

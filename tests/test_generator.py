@@ -87,10 +87,10 @@ def test_existing_output_is_refused_and_overwrite_replaces(tmp_path):
 def test_interrupted_generation_leaves_nothing(tmp_path, monkeypatch):
     real = generator.run_episode
 
-    def failing(preset, task):
+    def failing(preset, task, env=None):
         if task.episode_id == 3:
             raise KeyboardInterrupt
-        return real(preset, task)
+        return real(preset, task, env)
 
     monkeypatch.setattr(generator, "run_episode", failing)
     with pytest.raises(KeyboardInterrupt):

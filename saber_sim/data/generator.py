@@ -98,26 +98,22 @@ def base_config(preset: Preset) -> dict:
     }
 
 
-_ENV: DividedHighwayEnv | None = None
+def make_env(preset: Preset) -> DividedHighwayEnv:
+    """An env for the preset's episodes (each episode resets it with its own scene)."""
+    return DividedHighwayEnv(config=base_config(preset))
 
 
-def _env(preset: Preset) -> DividedHighwayEnv:
-    global _ENV
-    if _ENV is None:
-        _ENV = DividedHighwayEnv(config=base_config(preset))
-    return _ENV
-
-
-def run_episode(preset: Preset, task: EpisodeTask) -> pd.DataFrame:
+def run_episode(preset: Preset, task: EpisodeTask, env: DividedHighwayEnv | None = None) -> pd.DataFrame:
     """Simulate and record one episode, re-drawing (in its own stream) normal scenes that go wrong.
 
     A normal scene is re-drawn if anyone crashes or leaves the paved road; an anomaly scene
     if that happens before the ignore band around onset. An anomaly episode's recording
-    ends one step after a crash.
+    ends one step after a crash. ``env`` (default: a new one) must be one of ``preset``
+    (:func:`make_env`); every reset sets its whole config, so one env serves many episodes.
     """
     rng = np.random.default_rng(task.seed)
     drawn = scene_config(preset, task.behaviour, rng)
-    env = _env(preset)
+    env = make_env(preset) if env is None else env
     for _ in range(MAX_REDRAWS):
         env_seed = int(rng.integers(2**31 - 1))
         config = drawn if task.behaviour == "normal" else _when_ready(env, preset, drawn, env_seed)
@@ -202,7 +198,8 @@ def generate_tables(preset: Preset, seed: int, workers: int = 1, progress: bool 
 
 
 def _run_star(args) -> pd.DataFrame:
-    return run_episode(*args)
+    preset, task = args
+    return run_episode(preset, task)
 
 
 def _empty() -> pd.DataFrame:
