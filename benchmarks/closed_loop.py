@@ -2,7 +2,8 @@
 
     python benchmarks/closed_loop.py --checkpoint RUN [RUN ...] [--episodes 20] [--calibration-hours 10]
                                      [--normal-hours 2] [--false-alarms-per-hour 1] [--workers 2]
-                                     [--out out/closed_loop] [--rules-only]
+                                     [--out out/closed_loop] [--rules-only] [--rules-calibration-hours 3]
+                                     [--rules-episodes 10]
 
 Part 1 (``--seed``, default 0): every trained run and CVM on the same closed-loop episodes
 (:func:`saber_sim.closed_loop.closed_loop_compare`): each model's operating curve, the passive,
@@ -158,6 +159,8 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--out", default="out/closed_loop")
     ap.add_argument("--rules-only", action="store_true", help="part 2 only")
+    ap.add_argument("--rules-calibration-hours", type=float, default=3.0, help="part 2: [h] of calibration")
+    ap.add_argument("--rules-episodes", type=int, default=10, help="part 2: anomaly episodes per class")
     args = ap.parse_args()
     check_rate(args.false_alarms_per_hour)
     loaded = [detector_and_preset(c) for c in args.checkpoint]
