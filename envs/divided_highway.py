@@ -27,14 +27,14 @@ from highway_env import utils
 from highway_env.envs.common.abstract import AbstractEnv
 from highway_env.road.road import Road, RoadNetwork
 
+from envs.config import MIN_SPAWN_GAP, check_config
 from envs.indexed_road import IndexedNetwork, IndexedRoad
 from envs.layouts import NORMAL_LAYOUTS, Slot, get_layout
 from envs.placement import EgoSpot, partner_spot, subject_spot, subject_with_lane
 from envs.road import RoadGeometry, build_network, edge_of
-from policies.behaviour import Behaviour, EgoPlacement, get_behaviour
+from policies.behaviour import Behaviour, EgoPlacement, call_hook, get_behaviour, hook_errors
 from policies.driver import DriverDistribution, NormalDriver
 
-MIN_SPAWN_GAP = 25.0  # [m] between background vehicles in one lane at spawn
 AGENT_CRUISE_SPEED = 25.0  # [m/s] the default agent ego's wanted speed (``ego_cruise_speed``)
 
 
@@ -82,6 +82,7 @@ class DividedHighwayEnv(AbstractEnv):
         return RoadGeometry(**self.config["road"])
 
     def _reset(self) -> None:
+        check_config(self.config)
         self._create_road()
         self._create_vehicles()
 
@@ -158,7 +159,8 @@ class DividedHighwayEnv(AbstractEnv):
         if layout not in cls.layouts:
             raise ValueError(f"behaviour {cls.name!r} does not act in layout {layout!r}; use one of {cls.layouts}")
         duration = scene["behaviour_duration"] or float(rng.uniform(*cls.duration_range))
-        behaviour = cls(float(scene["intensity"]), float(scene["onset"]), duration, rng)
+        with hook_errors(cls, "__init__"):
+            behaviour = cls(float(scene["intensity"]), float(scene["onset"]), duration, rng)
         behaviour.partner = partner
         subject.attach(behaviour)
         self.scene.update(
@@ -255,7 +257,7 @@ class DividedHighwayEnv(AbstractEnv):
             return
         scheduled, cls, subject, partner = self._waiting
         now = self.time - 1 / self.config["policy_frequency"]  # step() advanced the clock before simulating
-        if now >= scheduled - 1e-9 and cls.ready(subject, partner):
+        if now >= scheduled - 1e-9 and call_hook(cls, "ready", subject, partner):
             subject.behaviour.onset = now
             self.scene["onset"] = now
             self._waiting = None

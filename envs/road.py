@@ -12,6 +12,8 @@ Each carriageway is its own directed edge of the :class:`RoadNetwork` ("e0"->"e1
 
 from __future__ import annotations
 
+import math
+import numbers
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -35,18 +37,19 @@ class RoadGeometry:
 
     def __post_init__(self) -> None:
         checks = {
-            "length": self.length > 0,
-            "lane_width": self.lane_width > 0,
-            "lanes_per_direction": self.lanes_per_direction >= 1,
-            "divider_width": self.divider_width >= 0,
-            "shoulder_width": self.shoulder_width >= 0,
-            "speed_limit": self.speed_limit > 0,
+            "length": _number(self.length) and 0 < self.length < math.inf,
+            "lane_width": _number(self.lane_width) and 0 < self.lane_width < math.inf,
+            "lanes_per_direction": isinstance(self.lanes_per_direction, numbers.Integral)
+            and self.lanes_per_direction >= 1,
+            "divider_width": _number(self.divider_width) and 0 <= self.divider_width < math.inf,
+            "shoulder_width": _number(self.shoulder_width) and 0 <= self.shoulder_width < math.inf,
+            "speed_limit": _number(self.speed_limit) and 0 < self.speed_limit < math.inf,
         }
         bad = [k for k, ok in checks.items() if not ok]
         if bad:
             raise ValueError(
-                f"invalid road geometry {bad}: length, lane_width and speed_limit must be > 0, "
-                f"lanes_per_direction >= 1, divider and shoulder widths >= 0 (got {asdict(self)})"
+                f"invalid road geometry {bad}: length, lane_width and speed_limit must be finite numbers > 0, "
+                f"lanes_per_direction an integer >= 1, divider and shoulder widths finite and >= 0 (got {asdict(self)})"
             )
 
     def lane_centre_y(self, direction: int, lane_id: int) -> float:
@@ -62,6 +65,10 @@ class RoadGeometry:
         """Whether each (x, y) position lies on the paved surface (lanes, shoulders, divider)."""
         p = np.asarray(positions, dtype=float).reshape(-1, 2)
         return (np.abs(p[:, 1]) <= self.paved_half_width) & (p[:, 0] >= 0) & (p[:, 0] <= self.length)
+
+
+def _number(x) -> bool:
+    return isinstance(x, numbers.Real) and not isinstance(x, bool)
 
 
 def edge_of(direction: int) -> tuple[str, str]:

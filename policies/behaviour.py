@@ -17,15 +17,25 @@ change IDM parameters and return ``None`` from ``control`` so the IDM keeps driv
 ``dynamics`` (replace the vehicle's state integration, e.g. a slip model), ``label``.
 ``partner`` is the scene's designated neighbour (victim, leader...), or None. ``ego`` (an
 :class:`EgoPlacement`) says where a closed-loop ego starts so that the behaviour endangers it.
+
+A hook of a behaviour outside this package that raises, or a ``control`` command that is not
+usable, becomes a :class:`BehaviourError` naming the class, the hook and what was wrong (the
+simulator's caller adds where it happened); a built-in behaviour's exception keeps its type
+and traceback, as any bug of this project.
 """
 
 from __future__ import annotations
 
+import traceback
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
+from pathlib import Path
 from typing import ClassVar
 
 import numpy as np
 
+#: per-row label codes (MAAD's major label), the one definition (``saber_sim.data.schema`` uses these)
 NORMAL, ABNORMAL, IGNORE = 0, 1, 2
 IGNORE_BEFORE = 0.4  # [s] the ignore band starts this long before onset
 IGNORE_AFTER = 0.6  # [s] and ends this long after it
@@ -187,6 +197,53 @@ class Behaviour:
         return NORMAL
 
 
+class UnknownBehaviourError(ValueError):
+    """No behaviour is registered under the name asked for (a user's mistake, not a bug)."""
+
+
+class BehaviourError(Exception):
+    """A behaviour's hook raised or returned something unusable: the behaviour's fault, not the simulator's."""
+
+    def __init__(self, behaviour: str, hook: str, problem: str) -> None:
+        super().__init__(behaviour, hook, problem)
+        self.behaviour, self.hook, self.problem = behaviour, hook, problem
+
+    def __str__(self) -> str:
+        return f"behaviour {self.behaviour}: {self.hook}() {self.problem}"
+
+
+def describe(behaviour: type[Behaviour] | Behaviour) -> str:
+    """``'name' (module.Class)`` of a behaviour class or instance, for messages."""
+    cls = behaviour if isinstance(behaviour, type) else type(behaviour)
+    return f"{getattr(cls, 'name', '')!r} ({cls.__module__}.{cls.__qualname__})"
+
+
+def _built_in(behaviour: type[Behaviour] | Behaviour) -> bool:
+    cls = behaviour if isinstance(behaviour, type) else type(behaviour)
+    return cls.__module__.split(".")[0] == __name__.split(".")[0]
+
+
+@contextmanager
+def hook_errors(behaviour: type[Behaviour] | Behaviour, hook: str) -> Iterator[None]:
+    """Turn an exception raised by a plug-in behaviour's ``hook`` into a :class:`BehaviourError` (see the module)."""
+    try:
+        yield
+    except BehaviourError:
+        raise
+    except Exception as err:
+        if _built_in(behaviour):
+            raise
+        frame = traceback.extract_tb(err.__traceback__)[-1]
+        where = f" at {Path(frame.filename).name}:{frame.lineno}"
+        raise BehaviourError(describe(behaviour), hook, f"raised {type(err).__name__}: {err}{where}") from err
+
+
+def call_hook(behaviour: type[Behaviour] | Behaviour, hook: str, *args):
+    """``getattr(behaviour, hook)(*args)`` under :func:`hook_errors`."""
+    with hook_errors(behaviour, hook):
+        return getattr(behaviour, hook)(*args)
+
+
 REGISTRY: dict[str, type[Behaviour]] = {}
 
 
@@ -213,4 +270,4 @@ def get_behaviour(name: str) -> type[Behaviour]:
     try:
         return REGISTRY[name]
     except KeyError:
-        raise ValueError(f"unknown behaviour {name!r}; choose from {sorted(REGISTRY)}") from None
+        raise UnknownBehaviourError(f"unknown behaviour {name!r}; choose from {sorted(REGISTRY)}") from None

@@ -12,6 +12,8 @@ driver drives normally.
 
 from __future__ import annotations
 
+import math
+import numbers
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -19,7 +21,54 @@ from highway_env.road.road import LaneIndex, Road
 from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.kinematics import Vehicle
 
+from policies.behaviour import BehaviourError, describe, hook_errors
 from policies.control import steer_along
+
+#: command key -> largest magnitude a vehicle can act on: a wheel angle beyond 90 degrees is not
+#: steering [rad]; 100 m/s2 (10 g) is far beyond any car's braking or acceleration [m/s2]
+COMMAND_LIMITS = {"steering": math.pi / 2, "acceleration": 100.0}
+
+
+def checked_command(behaviour, command) -> dict | None:
+    """``command`` if None or ``{"steering": rad, "acceleration": m/s2}`` of finite numbers; else a BehaviourError."""
+    if command is None:
+        return None
+    expected = (
+        "expected {'steering': rad, 'acceleration': m/s2} of finite numbers within "
+        f"+-{COMMAND_LIMITS['steering']:.4g} rad and +-{COMMAND_LIMITS['acceleration']:g} m/s2, "
+        "or None to drive normally"
+    )
+    if not isinstance(command, dict) or sorted(command) != sorted(COMMAND_LIMITS):
+        shown = f"keys {sorted(map(str, command))}" if isinstance(command, dict) else f"a {type(command).__name__}"
+        raise BehaviourError(describe(behaviour), "control", f"returned {shown}; {expected}")
+    bad = {k: v for k, v in command.items() if not (_finite_number(v) and abs(v) <= COMMAND_LIMITS[k])}
+    if bad:
+        raise BehaviourError(describe(behaviour), "control", f"returned {bad}; {expected}")
+    return command
+
+
+def _finite_number(x) -> bool:
+    return isinstance(x, numbers.Real) and not isinstance(x, bool) and math.isfinite(x)
+
+
+_PAIRS = ("speed_range", "jam_gap", "politeness")
+_POSITIVE = (
+    "speed_mean",
+    "speed_range",
+    "headway_median",
+    "jam_gap",
+    "lane_change_gain_median",
+    "speed_fluctuation_tau",
+    "lateral_fluctuation_tau",
+)
+_NON_NEGATIVE = (
+    "speed_std",
+    "headway_log_std",
+    "politeness",
+    "lane_change_gain_log_std",
+    "speed_fluctuation",
+    "lateral_fluctuation",
+)
 
 
 @dataclass(frozen=True)
@@ -44,6 +93,27 @@ class DriverDistribution:
     speed_fluctuation_tau: float = 6.0  # [s] its time constant
     lateral_fluctuation: float = 0.2  # [m] stationary std of the lateral-offset OU process
     lateral_fluctuation_tau: float = 2.5  # [s] its time constant
+
+    def __post_init__(self) -> None:
+        values = asdict(self)
+        bad = [k for k, v in values.items() if k not in _PAIRS and not _finite_number(v)]
+        bad += [
+            k
+            for k in _PAIRS
+            if not (
+                isinstance(values[k], (tuple, list))
+                and len(values[k]) == 2
+                and all(map(_finite_number, values[k]))
+                and values[k][0] <= values[k][1]
+            )
+        ]
+        if not bad:
+            bad = [k for k in _POSITIVE if np.min(values[k]) <= 0] + [k for k in _NON_NEGATIVE if np.min(values[k]) < 0]
+        if bad:
+            raise ValueError(
+                f"invalid driver distribution {bad}: expected finite numbers, (low, high) pairs with low <= high "
+                f"for {list(_PAIRS)}, {list(_POSITIVE)} > 0 and {list(_NON_NEGATIVE)} >= 0 (got {values})"
+            )
 
     def sample(self, rng: np.random.Generator) -> DriverParams:
         lo, hi = self.speed_range
@@ -148,13 +218,16 @@ class NormalDriver(IDMVehicle):
         if self.crashed:
             return
         if self.acting:
-            self.behaviour.ensure_started(self)
-            command = self.behaviour.control(self)
+            with hook_errors(self.behaviour, "start"):
+                self.behaviour.ensure_started(self)
+            with hook_errors(self.behaviour, "control"):
+                command = checked_command(self.behaviour, self.behaviour.control(self))
             if command is not None:
                 Vehicle.act(self, command)
                 return
         elif self.behaviour is not None:
-            self.behaviour.ensure_stopped(self)
+            with hook_errors(self.behaviour, "stop"):
+                self.behaviour.ensure_stopped(self)
         self.target_speed = self.params.desired_speed + self._speed_noise.value
         super().act()
 
@@ -162,11 +235,27 @@ class NormalDriver(IDMVehicle):
         self.clock += dt
         self._speed_noise.step(dt)
         self.lateral_offset = self._lateral_noise.step(dt)
-        if self.acting and self.behaviour.dynamics(self, dt):
-            self.timer += dt
-            self.on_state_update()
-            return
+        if self.acting:
+            with hook_errors(self.behaviour, "dynamics"):
+                integrated = self.behaviour.dynamics(self, dt)
+            if integrated:
+                self.timer += dt
+                self._check_state("dynamics")
+                self.on_state_update()
+                return
         super().step(dt)
+        if self.acting:
+            self._check_state("control")
+
+    def _check_state(self, hook: str) -> None:
+        """A :class:`BehaviourError` if the acting behaviour left this vehicle's state non-finite."""
+        state = (*np.asarray(self.position, dtype=float), float(self.heading), float(self.speed))
+        if not np.isfinite(state).all():
+            raise BehaviourError(
+                describe(self.behaviour),
+                hook,
+                f"left the vehicle's position, heading or speed non-finite {state}; keep commands and states finite",
+            )
 
     def steering_control(self, target_lane_index: LaneIndex) -> float:
         """Track the target lane at this driver's fluctuating lateral offset."""

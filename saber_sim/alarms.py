@@ -34,6 +34,7 @@ from typing import Any
 import numpy as np
 
 from saber_sim.atomic import write_text
+from saber_sim.errors import InputMissingError, UserError
 
 FORMAT = "saber-sim-alarm-v1"
 MIN_EVENTS = 3  #: a budget needs hours * rate >= this many alarms' worth of normal driving
@@ -52,7 +53,7 @@ class AlarmRule:
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.reference) and math.isfinite(self.threshold) and self.threshold >= 0):
-            raise ValueError(
+            raise UserError(
                 f"alarm rule needs a finite reference and threshold >= 0, got {self.reference}, {self.threshold}"
             )
 
@@ -62,7 +63,7 @@ class AlarmRule:
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> AlarmRule:
         if d.get("format") != FORMAT:
-            raise ValueError(f"not a saber-sim alarm rule (format {d.get('format')!r}, expected {FORMAT!r})")
+            raise UserError(f"not a saber-sim alarm rule (format {d.get('format')!r}, expected {FORMAT!r})")
         return cls(
             float(d["reference"]),
             float(d["threshold"]),
@@ -78,11 +79,11 @@ class AlarmRule:
     def load(cls, path: str | Path) -> AlarmRule:
         path = Path(path)
         if not path.is_file():
-            raise FileNotFoundError(f"no alarm rule at {path}; write one with `saber-sim closed-loop --out DIR`")
+            raise InputMissingError(f"no alarm rule at {path}; write one with `saber-sim closed-loop --out DIR`")
         try:
             return cls.from_dict(json.loads(path.read_text()))
         except (ValueError, KeyError, TypeError) as err:
-            raise ValueError(f"{path} is not a saber-sim alarm rule ({err}); calibrate a new one") from None
+            raise UserError(f"{path} is not a saber-sim alarm rule ({err}); calibrate a new one") from None
 
     def in_alarm(self, scores: np.ndarray) -> np.ndarray:
         """``(streams, steps)`` whether each vehicle is in alarm, for scores ``(streams, steps)`` (NaN: unscored)."""
@@ -96,13 +97,13 @@ class AlarmRule:
         """ValueError unless the rule was calibrated for this detector (and preset, when given)."""
         cal = self.calibration
         if cal.get("fingerprint") != fingerprint(detector):
-            raise ValueError(
+            raise UserError(
                 f"the alarm rule was calibrated for {cal.get('detector')!r} "
                 f"(fingerprint {str(cal.get('fingerprint'))[:12]}), not this {detector.name} "
                 f"(fingerprint {fingerprint(detector)[:12]}); calibrate one for this detector"
             )
         if preset_id is not None and cal.get("preset") != preset_id:
-            raise ValueError(
+            raise UserError(
                 f"the alarm rule was calibrated on {cal.get('preset')!r} scenes, not {preset_id!r}; "
                 "calibrate one on this preset"
             )
@@ -183,7 +184,7 @@ def check_rate(rate: float) -> float:
     """``rate`` [1/h] as a float, or a ValueError naming the valid range."""
     rate = float(rate)
     if not (math.isfinite(rate) and 0.0 < rate <= MAX_RATE):
-        raise ValueError(f"--false-alarms-per-hour must be a number in (0, {MAX_RATE:g}], got {rate}")
+        raise UserError(f"--false-alarms-per-hour must be a number in (0, {MAX_RATE:g}], got {rate}")
     return rate
 
 
@@ -202,17 +203,17 @@ def calibrate(
     """
     rate = check_rate(rate)
     if hours * rate < MIN_EVENTS:
-        raise ValueError(
+        raise UserError(
             f"{rate:g} false alarms per hour needs at least {needed_hours(rate):.3g} h of normal "
             f"driving to calibrate, got {hours:.3g} h; raise the calibration hours or the rate"
         )
     finite = scores[np.isfinite(scores)]
     if not len(finite):
-        raise ValueError("no scored steps in the normal driving: episodes shorter than the detector's window?")
+        raise UserError("no scored steps in the normal driving: episodes shorter than the detector's window?")
     quantile = reference_quantile if reference is None else None
     if reference is None:
         if not 0.0 < reference_quantile < 1.0:
-            raise ValueError(f"reference_quantile must be in (0, 1), got {reference_quantile}")
+            raise UserError(f"reference_quantile must be in (0, 1), got {reference_quantile}")
         reference = float(np.quantile(finite, reference_quantile))
     peaks = np.sort(excursion_peaks(cusum(scores, reference)))[::-1]
     allowed = int(math.floor(rate * hours))

@@ -1,105 +1,156 @@
-"""The ``saber-sim`` command line: argument parsing only, calling the library."""
+"""The ``saber-sim`` command line: argument parsing only, calling the library.
+
+Conventions shared by every subcommand:
+
+- A flag that takes several values takes them space-separated (``--models saber-vae cvm``,
+  ``--runs runs/*``), so shell globs work; ``--seed``, ``--device`` and ``--no-progress``
+  mean the same everywhere.
+- A command that writes an output folder refuses an existing one unless ``--overwrite``, and
+  replaces only one that saber-sim wrote (a dataset, an evaluation, a stress report), wholly;
+  outputs appear complete or not at all (:mod:`saber_sim.atomic`).
+- A mistake in the input (a flag, a file, a plug-in) prints one line,
+  ``saber-sim <command>: error: <what and how to fix it>``, and exits with status 2; an
+  interruption exits with 130; anything else is a bug and keeps its traceback.
+"""
 
 from __future__ import annotations
 
 import argparse
 import json
 import sys
-from dataclasses import asdict
 from pathlib import Path
+
+from saber_sim import __version__
+from saber_sim.atomic import ENVIRONMENT_ERRNOS
+from saber_sim.errors import UserError
+
+PLUGIN_WARNING = (
+    "A plug-in is Python code: loading it runs it with your rights, like any import. Load only plug-ins you trust."
+)
+
+
+def _shared(*flags: str) -> argparse.ArgumentParser:
+    """A parent parser with the named shared flags: the one definition of --seed, --device and --no-progress."""
+    parent = argparse.ArgumentParser(add_help=False)
+    if "seed" in flags:
+        parent.add_argument("--seed", type=int, help="random seed, an integer >= 0 (default: 0)")
+    if "device" in flags:
+        parent.add_argument("--device", help="torch device: cpu, cuda or cuda:N (default: cpu)")
+    if "no-progress" in flags:
+        parent.add_argument("--no-progress", action="store_true", help="no progress bars")
+    return parent
+
+
+def _name(value: str) -> str:
+    """A list item: space-separated lists are the convention, so a comma is a mistake to point out."""
+    if "," in value:
+        raise argparse.ArgumentTypeError(f"{value!r}: give several values space-separated, not comma-separated")
+    return value
+
+
+def _positive(value: str) -> int:
+    n = int(value)
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"must be an integer >= 1, got {value}")
+    return n
+
+
+def _seed(args) -> int:
+    return 0 if args.seed is None else args.seed
 
 
 def _add_generate(sub) -> None:
-    p = sub.add_parser("generate", help="generate a labelled dataset (parquet + meta.json)")
+    p = sub.add_parser(
+        "generate",
+        parents=[_shared("seed", "no-progress")],
+        help="generate a labelled dataset (parquet + meta.json)",
+    )
     p.add_argument("--preset", default="maad", help="preset id or name (default: maad, the latest maad-vN)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", required=True, help="output folder (refused if it exists, unless --overwrite)")
+    p.add_argument("--out", required=True, help="output folder (an existing one is refused, unless --overwrite)")
     p.add_argument("--workers", type=int, default=1, help="parallel processes (output identical to 1)")
-    p.add_argument("--overwrite", action="store_true")
+    p.add_argument("--overwrite", action="store_true", help="replace --out if it holds a saber-sim dataset")
     p.add_argument("--train-episodes", type=int)
     p.add_argument("--val-episodes", type=int)
     p.add_argument("--test-normal-episodes", type=int)
     p.add_argument("--test-per-class", type=int)
-    p.add_argument("--behaviours", help="comma-separated anomaly classes for the test split")
+    p.add_argument("--behaviours", nargs="+", type=_name, help="anomaly classes for the test split")
     p.add_argument("--intensity", type=float, nargs=2, metavar=("LOW", "HIGH"), help="intensity range in [0, 1]")
     p.add_argument("--background-vehicles", type=int)
     p.add_argument("--lane-width", type=float, help="[m]")
     p.add_argument("--road-length", type=float, help="[m]")
     p.add_argument("--maad-export", action="store_true", help="also write MAAD's text format under OUT/maad/")
-    p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_generate)
 
 
 def cmd_generate(args) -> int:
     from saber_sim.data.generator import generate
-    from saber_sim.data.presets import customise, get_preset
+    from saber_sim.data.presets import customise, customise_road, get_preset
 
     preset = get_preset(args.preset)
-    road = preset.road
-    if args.lane_width is not None or args.road_length is not None:
-        from envs.road import RoadGeometry
-
-        changes = {"lane_width": args.lane_width, "length": args.road_length}
-        road = RoadGeometry(**{**asdict(road), **{k: v for k, v in changes.items() if v is not None}})
     preset = customise(
         preset,
         train_episodes=args.train_episodes,
         val_episodes=args.val_episodes,
         test_normal_episodes=args.test_normal_episodes,
         test_per_class=args.test_per_class,
-        behaviours=tuple(b.strip() for b in args.behaviours.split(",")) if args.behaviours else None,
+        behaviours=tuple(args.behaviours) if args.behaviours else None,
         intensity=tuple(args.intensity) if args.intensity else None,
         background_vehicles=args.background_vehicles,
-        road=road if road is not preset.road else None,
-    ).validate()
-    if args.workers < 1:
-        raise ValueError(f"--workers must be >= 1, got {args.workers}")
-    meta = generate(
-        preset, args.seed, args.out, workers=args.workers, overwrite=args.overwrite, progress=not args.no_progress
+        road=customise_road(preset.road, lane_width=args.lane_width, length=args.road_length),
     )
-    if args.maad_export:
-        from saber_sim.data.io import read_dataset
-        from saber_sim.data.maad import export_maad
-
-        export_maad(read_dataset(args.out), Path(args.out) / "maad", overwrite=True)
+    meta = generate(
+        preset,
+        _seed(args),
+        args.out,
+        workers=args.workers,
+        overwrite=args.overwrite,
+        progress=not args.no_progress,
+        maad=args.maad_export,
+    )
     print(json.dumps({"out": str(args.out), "preset": meta["preset"], "counts": meta["counts"]}, indent=2))
     return 0
 
 
 def _add_render(sub) -> None:
+    from saber_sim.data.schema import SPLITS
+
     p = sub.add_parser("render", help="draw one episode (PNG or GIF), vehicles coloured by label")
     p.add_argument("--data", required=True, help="dataset folder")
-    p.add_argument("--split", default="test", choices=("train", "val", "test"))
+    p.add_argument("--split", default="test", choices=SPLITS)
     p.add_argument("--episode", type=int, help="episode id (default: the split's first anomaly episode)")
-    p.add_argument("--out", required=True, help="output .png or .gif")
+    p.add_argument("--out", required=True, help="output .png or .gif (an existing file is refused, unless --overwrite)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing --out file")
     p.set_defaults(func=cmd_render)
 
 
 def cmd_render(args) -> int:
+    from saber_sim.atomic import check_output_file
     from saber_sim.data.io import dataset_geometry, read_dataset
-    from saber_sim.render import render_episode
+    from saber_sim.render import check_suffix, first_anomaly_episode, render_episode
 
-    tables = read_dataset(args.data, splits=(args.split,))
-    df = tables[args.split]
-    episode = args.episode
-    if episode is None:
-        acting = df[df["behavior"] != "normal"]
-        episode = int((acting if len(acting) else df)["episode_id"].iloc[0])
-    path = render_episode(df, episode, dataset_geometry(args.data), args.out)
-    print(path)
+    check_suffix(args.out, (".png", ".gif"))
+    check_output_file(args.out, args.overwrite)
+    df = read_dataset(args.data, splits=(args.split,))[args.split]
+    episode = first_anomaly_episode(df) if args.episode is None else args.episode
+    print(render_episode(df, episode, dataset_geometry(args.data), args.out))
     return 0
 
 
 def _add_train(sub) -> None:
-    p = sub.add_parser("train", help="train a detector on a dataset's normal split")
+    p = sub.add_parser(
+        "train",
+        parents=[_shared("seed", "device", "no-progress")],
+        help="train a detector on a dataset's normal split",
+    )
     p.add_argument("--model", required=True, help="detector name (see --help of evaluate for the list)")
     p.add_argument("--data", required=True, help="dataset folder")
-    p.add_argument("--out", required=True, help="run folder (gets checkpoint.pt)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", required=True, help="run folder (gets checkpoint.pt; an existing one needs --resume)")
     p.add_argument("--epochs", type=int, help="maximum epochs (default: the model's; early stopping on val)")
-    p.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N")
-    p.add_argument("--resume", action="store_true", help="continue an interrupted run in --out")
-    p.add_argument("--no-progress", action="store_true")
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue the interrupted run in --out; it keeps its own model, seed, epochs and device",
+    )
     p.set_defaults(func=cmd_train)
 
 
@@ -123,50 +174,60 @@ def cmd_train(args) -> int:
 def _add_evaluate(sub) -> None:
     from saber_sim.models import available
 
-    p = sub.add_parser("evaluate", help="score runs on the test split; write the paper's tables, scores and plots")
-    p.add_argument("--data", required=True, help="dataset folder")
-    p.add_argument("--out", required=True, help="output folder")
-    p.add_argument("--runs", nargs="*", default=[], help="run folders or checkpoints to evaluate")
-    p.add_argument(
-        "--scores", nargs="*", default=[], help="outside frame scores (parquet/csv: episode_id, t, model, seed, score)"
+    p = sub.add_parser(
+        "evaluate",
+        parents=[_shared("device", "no-progress")],
+        help="score runs on the test split; write the paper's tables, scores and plots",
     )
-    p.add_argument("--models", help=f"train these first (comma-separated; from {', '.join(available())})")
-    p.add_argument("--seeds", type=int, default=1, help="with --models: train seeds 0..K-1 of each model")
-    p.add_argument("--epochs", type=int, help="with --models: maximum epochs")
-    p.add_argument("--device", default="cpu")
+    p.add_argument("--data", required=True, help="dataset folder")
     p.add_argument(
-        "--episodes", type=int, nargs="*", help="test episodes to plot (default: normal, off-road, wrong-way)"
+        "--out", required=True, help="output folder (an earlier evaluation there is replaced only with --overwrite)"
+    )
+    p.add_argument("--overwrite", action="store_true", help="replace an earlier evaluation in --out (keeps OUT/runs)")
+    p.add_argument("--runs", nargs="+", default=[], help="run folders or checkpoints to evaluate")
+    p.add_argument(
+        "--scores", nargs="+", default=[], help="outside frame scores (parquet/csv: episode_id, t, model, seed, score)"
+    )
+    p.add_argument(
+        "--models",
+        nargs="+",
+        type=_name,
+        help=f"train these first into OUT/runs, resuming or reusing runs there (from {', '.join(available())})",
+    )
+    p.add_argument("--seeds", type=_positive, default=1, help="with --models: train seeds 0..K-1 of each model")
+    p.add_argument("--epochs", type=int, help="with --models: maximum epochs")
+    p.add_argument(
+        "--episodes", type=int, nargs="+", help="test episodes to plot (default: normal, off-road, wrong-way)"
     )
     p.add_argument("--no-plots", action="store_true")
-    p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_evaluate)
 
 
 def cmd_evaluate(args) -> int:
-    from saber_sim.evaluation import evaluate
+    from saber_sim.evaluation import RUNS, check_out, evaluate
     from saber_sim.metrics import to_markdown
-    from saber_sim.training import train_run
+    from saber_sim.training import train_runs
 
+    check_out(args.out, args.overwrite)
     runs = list(args.runs)
     if args.models:
-        if args.seeds < 1:
-            raise ValueError(f"--seeds must be >= 1, got {args.seeds}")
-        for model in [m.strip() for m in args.models.split(",") if m.strip()]:
-            for seed in range(args.seeds):
-                run = Path(args.out) / "runs" / f"{model}-seed{seed}"
-                train_run(
-                    model,
-                    args.data,
-                    run,
-                    seed=seed,
-                    epochs=args.epochs,
-                    device=args.device,
-                    resume=(run / "checkpoint.pt").exists(),
-                    progress=not args.no_progress,
-                )
-                runs.append(run)
+        runs += train_runs(
+            args.models,
+            range(args.seeds),
+            args.data,
+            Path(args.out) / RUNS,
+            epochs=args.epochs,
+            device=args.device,
+            progress=not args.no_progress,
+        )
     result = evaluate(
-        args.data, runs, args.out, extra_scores=args.scores, episodes=args.episodes, plots=not args.no_plots
+        args.data,
+        runs,
+        args.out,
+        extra_scores=args.scores,
+        episodes=args.episodes,
+        plots=not args.no_plots,
+        overwrite=args.overwrite,
     )
     print(
         f"dataset {result['report']['dataset']['preset']} (content {result['report']['dataset']['content_hash'][:12]})"
@@ -178,7 +239,12 @@ def cmd_evaluate(args) -> int:
 
 
 def _add_stress(sub) -> None:
-    p = sub.add_parser("stress", help="score a trained run on new episodes of a plug-in anomaly type")
+    p = sub.add_parser(
+        "stress",
+        parents=[_shared("seed", "no-progress")],
+        help="score a trained run on new episodes of a plug-in anomaly type",
+        description="Score a trained run on new episodes of a plug-in anomaly type. " + PLUGIN_WARNING,
+    )
     p.add_argument(
         "--checkpoint", required=True, help="run folder or checkpoint.pt (its stored dataset config sets the scenes)"
     )
@@ -186,7 +252,8 @@ def _add_stress(sub) -> None:
         "--anomaly",
         required=True,
         metavar="MODULE:CLASS",
-        help="behaviour class, e.g. policies.extra_anomalies:SuddenBraking (the current folder is searched)",
+        help="behaviour class, e.g. policies.extra_anomalies:SuddenBraking; a module not installed is looked up "
+        "in the current folder. " + PLUGIN_WARNING,
     )
     p.add_argument("--episodes", type=int, default=50, help="anomaly episodes (default: 50)")
     p.add_argument(
@@ -194,7 +261,6 @@ def _add_stress(sub) -> None:
         type=int,
         help="normal episodes (default: the training preset's test-split share, maad-v2: 25 per 55)",
     )
-    p.add_argument("--seed", type=int, default=0, help="episode seed (streams apart from any dataset's)")
     p.add_argument(
         "--intensity",
         type=float,
@@ -203,6 +269,7 @@ def _add_stress(sub) -> None:
         help="intensity range in [0, 1] (default: the training preset's)",
     )
     p.add_argument("--out", help="folder for metrics.json, metrics.md and scores.parquet")
+    p.add_argument("--overwrite", action="store_true", help="replace an earlier stress report in --out")
     p.add_argument(
         "--closed-loop",
         action="store_true",
@@ -211,15 +278,12 @@ def _add_stress(sub) -> None:
     p.add_argument("--false-alarms-per-hour", type=float, default=1.0, help="with --closed-loop: alarm budget [1/h]")
     p.add_argument("--calibration-hours", type=float, default=3.0, help="with --closed-loop: [h] of calibration")
     p.add_argument("--normal-hours", type=float, default=2.0, help="with --closed-loop: [h] of false-alarm driving")
-    p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_stress)
 
 
 def cmd_stress(args) -> int:
     from saber_sim.stress import stress_markdown, stress_test
 
-    if str(Path.cwd()) not in sys.path:  # plug-in modules in the current folder, as with `python -m`
-        sys.path.insert(0, str(Path.cwd()))
     sections = {}
     if args.closed_loop:
         from functools import partial
@@ -238,11 +302,13 @@ def cmd_stress(args) -> int:
         args.anomaly,
         episodes=args.episodes,
         normal_episodes=args.normal_episodes,
-        seed=args.seed,
+        seed=_seed(args),
         out=args.out,
         intensity=args.intensity,
         progress=not args.no_progress,
         sections=sections,
+        overwrite=args.overwrite,
+        plugin_folder=Path.cwd(),
     )
     print(stress_markdown(report))
     if "closed_loop" in report:
@@ -343,7 +409,8 @@ def cmd_closed_loop(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="saber-sim", description=__doc__)
+    parser = argparse.ArgumentParser(prog="saber-sim", description=__doc__.splitlines()[0])
+    parser.add_argument("--version", action="version", version=f"saber-sim {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
     _add_generate(sub)
     _add_render(sub)
@@ -355,12 +422,25 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from policies.behaviour import BehaviourError, UnknownBehaviourError
+
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except (ValueError, FileExistsError, FileNotFoundError, PermissionError) as err:  # bad input, not a bug
-        print(f"saber-sim {args.command}: error: {err}", file=sys.stderr)
-        return 2
+    except (UserError, UnknownBehaviourError, BehaviourError) as err:  # a plug-in's fault is the user's to fix
+        return _fail(args.command, str(err))
+    except OSError as err:  # the machine's (disk full, read-only, permissions), not the code's
+        if err.errno not in ENVIRONMENT_ERRNOS:
+            raise
+        return _fail(args.command, f"{err.strerror}: {err.filename}" if err.filename else str(err))
+    except KeyboardInterrupt:
+        print(f"saber-sim {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+def _fail(command: str, message: str) -> int:
+    print(f"saber-sim {command}: error: {' '.join(message.split())}", file=sys.stderr)
+    return 2
 
 
 if __name__ == "__main__":

@@ -63,6 +63,7 @@ from saber_sim.alarms import MIN_EVENTS, AlarmRule, calibrate, check_rate, finge
 from saber_sim.data.generator import base_config
 from saber_sim.data.presets import Preset
 from saber_sim.data.recorder import Recorder
+from saber_sim.errors import UserError
 from saber_sim.models.base import Detector
 from saber_sim.online import AnomalyScoreWrapper
 from saber_sim.safety import time_to_collision
@@ -147,9 +148,9 @@ def plan(
 ) -> list[Episode]:
     """The episodes of one kind: ``episodes_per_class`` of each behaviour, or normal ones for ``hours`` [h]."""
     if kind not in KINDS:
-        raise ValueError(f"kind must be one of {sorted(KINDS)}, got {kind!r}")
+        raise UserError(f"kind must be one of {sorted(KINDS)}, got {kind!r}")
     if not behaviours:
-        raise ValueError("no anomaly classes to evaluate; name at least one behaviour")
+        raise UserError("no anomaly classes to evaluate; name at least one behaviour")
     root = np.random.SeedSequence([CLOSED_LOOP_STREAM, seed, KINDS[kind]])
     if kind == "anomaly":
         kinds = [b for b in behaviours for _ in range(episodes_per_class)]
@@ -348,7 +349,7 @@ def run_all(
 ) -> list[dict]:
     """Drive ``episodes`` with one ego mode, in ``workers`` processes; records in episode order."""
     if workers < 1:
-        raise ValueError(f"--workers must be >= 1, got {workers}")
+        raise UserError(f"--workers must be >= 1, got {workers}")
     size = max(1, math.ceil(len(episodes) / (4 * workers)))
     chunks = [list(episodes[i : i + size]) for i in range(0, len(episodes), size)]
     jobs = [(mode, setup, c, extra) for c in chunks]
@@ -439,7 +440,7 @@ def calibrate_rules(
     }
     base = calibrate(scores, hours, max(rates), calibration=info) if hours * max(rates) >= MIN_EVENTS else None
     if base is None:
-        raise ValueError(
+        raise UserError(
             f"{hours:.3g} h of calibration driving estimate no rate of {sorted(rates)} per hour; "
             f"{MIN_EVENTS / max(rates):.3g} h are needed at least"
         )
@@ -499,12 +500,12 @@ def closed_loop_compare(
     rate = check_rate(false_alarms_per_hour)
     for name, value in (("calibration hours", calibration_hours), ("normal hours", normal_hours)):
         if not (math.isfinite(value) and value > 0):
-            raise ValueError(f"{name} must be a number > 0, got {value}")
+            raise UserError(f"{name} must be a number > 0, got {value}")
     if episodes_per_class < 1:
-        raise ValueError(f"episodes per class must be >= 1, got {episodes_per_class}")
+        raise UserError(f"episodes per class must be >= 1, got {episodes_per_class}")
     alarms = list(alarms) if alarms is not None else [None] * len(detectors)
     if calibration_hours * rate < MIN_EVENTS and any(a is None for a in alarms):
-        raise ValueError(
+        raise UserError(
             f"{rate:g} false alarms per hour needs at least {MIN_EVENTS / rate:.3g} h of calibration "
             f"driving, got {calibration_hours:g} h; raise --calibration-hours or the rate"
         )

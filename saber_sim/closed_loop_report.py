@@ -15,6 +15,7 @@ import numpy as np
 from saber_sim.alarms import MIN_EVENTS, AlarmRule
 from saber_sim.atomic import atomic_dir, write_text
 from saber_sim.closed_loop import EGOS, FORMAT, Setup, count_alarms, detections, hours_of
+from saber_sim.errors import OutputExistsError, UserError
 from saber_sim.evaluation import plain
 
 DANGER_COLLISIONS = 0.25  #: a class is dangerous when the passive ego collides in at least this share
@@ -251,9 +252,9 @@ def write_outputs(report: dict, out: str | os.PathLike, overwrite: bool = False)
     out = Path(out)
     if out.exists():
         if not overwrite:
-            raise FileExistsError(f"output {out} exists; pass --overwrite to replace it or choose another --out")
+            raise OutputExistsError(f"output {out} exists; pass --overwrite to replace it or choose another --out")
         if not _is_closed_loop_output(out):
-            raise ValueError(
+            raise UserError(
                 f"--overwrite replaces only a closed-loop output folder, and {out} is not one "
                 "(no closed_loop.json); choose another --out"
             )

@@ -15,16 +15,18 @@ Outputs in ``out/``:
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
-from sklearn.metrics import roc_curve
+from sklearn.metrics import auc, roc_curve
 
-from saber_sim.atomic import write_atomic, write_text
+from saber_sim.atomic import check_output_dir, replace_entries, staging_dir, write_atomic, write_text
 from saber_sim.data.io import dataset_geometry, read_dataset, read_meta
+from saber_sim.errors import InputMissingError, UserError
 from saber_sim.features import FrameTensors, frame_tensors, gather, window_starts
+from saber_sim.jsonable import json_format, write_json
+from saber_sim.jsonable import plain as plain  # re-exported: reports built here and in closed_loop use it
 from saber_sim.metrics import (
     INTENSITY_BINS,
     frame_table,
@@ -40,6 +42,8 @@ from saber_sim.scoring import score_frames
 from saber_sim.training import check_compatible, load_finished_run
 
 SCORE_COLUMNS = ["episode_id", "t", "model", "seed", "score"]
+FORMAT = "saber-sim-evaluation-v1"  #: ``metrics.json["format"]`` of an evaluation
+RUNS = "runs"  #: the folder of an evaluation's own trained runs (``evaluate --models``)
 
 
 def score_runs(meta: dict, tensors: FrameTensors, runs: list[str | Path]) -> tuple[pd.DataFrame, pd.DataFrame, dict]:
@@ -63,13 +67,28 @@ def score_runs(meta: dict, tensors: FrameTensors, runs: list[str | Path]) -> tup
 
 
 def read_scores(path: str | Path) -> pd.DataFrame:
-    """An outside detector's frame scores (parquet or CSV with ``episode_id, t, model, seed, score``)."""
+    """An outside detector's frame scores (parquet or CSV with ``episode_id, t, model, seed, score``), checked."""
     path = Path(path)
-    df = pd.read_parquet(path) if path.suffix == ".parquet" else pd.read_csv(path)
+    if not path.is_file():
+        raise InputMissingError(f"score file {path} does not exist or is not a file")
+    try:
+        df = pd.read_parquet(path) if path.suffix == ".parquet" else pd.read_csv(path)
+    except Exception as err:  # pyarrow and pandas raise several types for unreadable files
+        raise UserError(f"{path} is not a readable score file ({type(err).__name__}: {err})") from None
     missing = [c for c in SCORE_COLUMNS if c not in df.columns]
     if missing:
-        raise ValueError(f"{path}: score file is missing columns {missing}; expected {SCORE_COLUMNS}")
-    return df[SCORE_COLUMNS]
+        raise UserError(f"{path}: score file is missing columns {missing}; expected {SCORE_COLUMNS}")
+    df = df[SCORE_COLUMNS].copy()
+    for column in ("episode_id", "t", "seed"):
+        values = pd.to_numeric(df[column], errors="coerce")
+        if values.isna().any() or (values != values.round()).any():
+            raise UserError(f"{path}: column {column!r} must hold integers")
+        df[column] = values.astype(np.int64)
+    df["score"] = pd.to_numeric(df["score"], errors="coerce").where(df["score"].notna())
+    if df["score"].isna().all() or np.isinf(df["score"]).any():
+        raise UserError(f"{path}: column 'score' must hold numbers (NaN for unscored frames), not all NaN, no inf")
+    df["model"] = df["model"].astype(str)
+    return df
 
 
 def evaluate(
@@ -79,40 +98,67 @@ def evaluate(
     extra_scores: list[str | Path] = (),
     episodes: list[int] | None = None,
     plots: bool = True,
+    overwrite: bool = False,
 ) -> dict:
-    """Score ``runs`` (and ``extra_scores``) on the test split; write the outputs listed in the module docstring."""
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    """Score ``runs`` (and ``extra_scores``) on the test split; write the outputs listed in the module docstring.
+
+    ``out`` follows the output-folder rule of :mod:`saber_sim.atomic` (``overwrite`` replaces
+    only an earlier evaluation), with one exception: its ``runs/`` folder, the runs of
+    :func:`saber_sim.training.train_runs`, is kept. The outputs are built in a temporary
+    folder and moved in with ``metrics.json`` last, so ``out`` holds a ``metrics.json`` only
+    beside a complete set of outputs.
+    """
+    check_out(out, overwrite)
     meta = read_meta(data)
     test = read_dataset(data, ("test",))["test"]
+    if episodes is not None:
+        unknown = sorted(set(episodes) - set(test["episode_id"].unique().tolist()))
+        if unknown:
+            ids = sorted(test["episode_id"].unique().tolist())
+            raise UserError(
+                f"--episodes {unknown} are not test episodes of {data}; they run from {ids[0]} to {ids[-1]}"
+            )
+    outside = [read_scores(p) for p in extra_scores]
+    if not runs and not outside:
+        raise UserError("nothing to evaluate: give --runs and/or --scores")
     tensors = frame_tensors(test, float(meta["dt"]))
     frames, vehicles, detectors = score_runs(meta, tensors, runs)
-    outside = [read_scores(p) for p in extra_scores]
     scores = pd.concat([frames[SCORE_COLUMNS], *outside], ignore_index=True)
-    if scores.empty:
-        raise ValueError("nothing to evaluate: give --runs and/or --scores")
     labels = frame_table(test)
     results = run_metrics(labels, scores)
     t1 = table1(results["overall"])
     t3 = table3(results["class"])
     t3i = table3(results["intensity"], order=list(INTENSITY_BINS))
     report = {
+        "format": FORMAT,
         "dataset": {k: meta[k] for k in ("preset", "preset_name", "preset_version", "seed", "content_hash")},
         "runs": results["overall"].to_dict("records"),
         "per_class": results["class"].to_dict("records"),
         "per_intensity": results["intensity"].to_dict("records"),
         "summary": _summary_json(results["overall"]),
     }
-    write_text(out / "metrics.json", json.dumps(plain(report), indent=2, allow_nan=False) + "\n")
-    write_text(out / "table1.md", to_markdown(t1))
-    write_text(out / "table3.md", to_markdown(t3))
-    write_text(out / "table3_intensity.md", to_markdown(t3i))
-    labelled = scores.merge(labels[["episode_id", "t", "label", "behavior"]], on=["episode_id", "t"], how="left")
-    write_parquet(out / "scores.parquet", labelled)
-    write_parquet(out / "vehicle_scores.parquet", vehicles)
-    if plots:
-        write_plots(out, data, test, tensors, labels, scores, detectors, episodes)
+    with staging_dir(out) as tmp:
+        write_text(tmp / "table1.md", to_markdown(t1))
+        write_text(tmp / "table3.md", to_markdown(t3))
+        write_text(tmp / "table3_intensity.md", to_markdown(t3i))
+        labelled = scores.merge(labels[["episode_id", "t", "label", "behavior"]], on=["episode_id", "t"], how="left")
+        write_parquet(tmp / "scores.parquet", labelled)
+        write_parquet(tmp / "vehicle_scores.parquet", vehicles)
+        if plots:
+            write_plots(tmp, data, test, tensors, labels, scores, detectors, episodes)
+        write_json(tmp / "metrics.json", report)
+        replace_entries(tmp, Path(out), keep=(RUNS,), last="metrics.json")
     return {"table1": t1, "table3": t3, "table3_intensity": t3i, "report": report}
+
+
+def check_out(out: str | Path, overwrite: bool = False) -> Path:
+    """Check ``out`` against the output-folder rule (see :func:`evaluate`) before any work; returns it."""
+    return check_output_dir(out, overwrite, is_evaluation, "evaluation", keep=(RUNS,))
+
+
+def is_evaluation(folder: str | Path) -> bool:
+    """Whether ``folder`` holds an evaluation's ``metrics.json``."""
+    return json_format(Path(folder) / "metrics.json") == FORMAT
 
 
 def write_plots(
@@ -134,7 +180,7 @@ def write_plots(
         ev = join_scores(labels, first)
         y = (ev["label"] == 1).to_numpy(int)
         fpr, tpr, _ = roc_curve(y, ev["score"].to_numpy(float))
-        curves[f"{model} (seed {first['seed'].iloc[0]})"] = (fpr, tpr, float(np.trapezoid(tpr, fpr)))
+        curves[f"{model} (seed {first['seed'].iloc[0]})"] = (fpr, tpr, float(auc(fpr, tpr)))
     plot_roc(curves, out / "roc.png")
     geometry = dataset_geometry(data)
     best = _preferred_model(scores)
@@ -185,19 +231,6 @@ def _summary_json(overall: pd.DataFrame) -> dict:
         model: {m: {stat: s.loc[model, (m, stat)] for stat in ("mean", "std", "n")} for m in metrics}
         for model in s.index
     }
-
-
-def plain(x):
-    """JSON-ready copy: numpy scalars to Python, NaN/inf to None."""
-    if isinstance(x, dict):
-        return {str(k): plain(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [plain(v) for v in x]
-    if isinstance(x, (np.integer, np.bool_)):
-        return x.item()
-    if isinstance(x, (float, np.floating)):
-        return float(x) if np.isfinite(x) else None
-    return x
 
 
 def write_parquet(path: Path, df: pd.DataFrame) -> Path:

@@ -21,6 +21,8 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 
+from saber_sim.errors import UserError
+
 WINDOW = 15  #: T', window length [steps]
 NEIGHBOUR_RADIUS = 45.0  #: d, neighbour attention radius [m]
 
@@ -96,7 +98,7 @@ def frame_tensors(
     ``n_slots`` pads the vehicle axis (defaults to the most vehicles of any episode).
     """
     if dt <= 0:
-        raise ValueError(f"dt must be positive, got {dt}")
+        raise UserError(f"dt must be positive, got {dt}")
     cols = {c: np.asarray(table[c]) for c in FEATURE_COLUMNS}
     order = np.lexsort((cols["vehicle_id"], cols["t"], cols["episode_id"]))
     cols = {c: v[order] for c, v in cols.items()}
@@ -125,7 +127,7 @@ def frame_tensors(
     needed = int(slot.max()) + 1 if len(slot) else 1
     n = needed if n_slots is None else n_slots
     if needed > n:
-        raise ValueError(f"an episode has {needed} vehicles but n_slots={n}; raise n_slots")
+        raise UserError(f"an episode has {needed} vehicles but n_slots={n}; raise n_slots")
 
     X = np.zeros((n_frames, n, 2), np.float32)
     C = np.zeros((n_frames, n, 2), np.float64)
@@ -162,7 +164,7 @@ def window_starts(frames: FrameTensors, T: int = WINDOW, stride: int = 1) -> np.
     A window is kept when at least one vehicle is present in all of its steps.
     """
     if T < 2 or stride < 1:
-        raise ValueError(f"need T >= 2 and stride >= 1, got T={T}, stride={stride}")
+        raise UserError(f"need T >= 2 and stride >= 1, got T={T}, stride={stride}")
     F = len(frames)
     if F < T:
         return np.zeros(0, np.int64)

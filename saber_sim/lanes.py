@@ -18,6 +18,7 @@ of the nearest lane.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -25,6 +26,7 @@ from highway_env.road.lane import AbstractLane, StraightLane
 from highway_env.road.road import LaneIndex, RoadNetwork
 
 from policies.control import lane_indexes
+from saber_sim.errors import UserError
 
 BLOCK = 5.0  #: b, lane block length [m]
 
@@ -46,8 +48,8 @@ class LaneGraph:
     """Position-only lane lookup and lane nodes over a :class:`RoadNetwork`, vectorised over vehicles."""
 
     def __init__(self, network: RoadNetwork, block: float = BLOCK) -> None:
-        if not block > 0:
-            raise ValueError(f"lane block length must be > 0, got {block}")
+        if not (isinstance(block, (int, float)) and 0 < block < math.inf):
+            raise UserError(f"lane block length must be a finite number > 0 [m], got {block!r}")
         self.network = network
         self.block = block
         self.indexes: list[LaneIndex] = lane_indexes(network)

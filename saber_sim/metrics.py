@@ -27,6 +27,7 @@ from sklearn.metrics import average_precision_score, roc_auc_score, roc_curve
 
 from policies.behaviour import MAAD_CODES
 from saber_sim.data.schema import ABNORMAL, IGNORE, NORMAL
+from saber_sim.errors import UserError
 
 #: metric key -> column title of the paper's Table 1
 METRICS: dict[str, str] = {
@@ -50,7 +51,7 @@ RUN_KEYS = ["model", "seed"]
 def _require(df: pd.DataFrame, columns: Sequence[str], what: str) -> None:
     missing = [c for c in columns if c not in df.columns]
     if missing:
-        raise ValueError(f"{what} is missing columns {missing}; expected at least {list(columns)}")
+        raise UserError(f"{what} is missing columns {missing}; expected at least {list(columns)}")
 
 
 def frame_table(rows: pd.DataFrame) -> pd.DataFrame:
@@ -63,7 +64,7 @@ def frame_table(rows: pd.DataFrame) -> pd.DataFrame:
     _require(rows, ["episode_id", "t", "vehicle_id", "label", "behavior", "intensity"], "vehicle table")
     bad = sorted(set(np.unique(rows["label"]).tolist()) - {NORMAL, ABNORMAL, IGNORE})
     if bad:
-        raise ValueError(
+        raise UserError(
             f"vehicle table has label codes {bad}; expected {NORMAL} normal, {ABNORMAL} abnormal, {IGNORE} ignore"
         )
     rows = rows.sort_values(FRAME_KEYS + ["vehicle_id"], kind="stable")
@@ -81,18 +82,18 @@ def join_scores(frames: pd.DataFrame, scores: pd.DataFrame) -> pd.DataFrame:
 
     ``scores`` has one row per frame (``episode_id, t, score``; other columns are ignored); a
     frame without a score row counts as unscored. A score for a frame that has no label is a
-    ValueError (scores and labels of different data). The numbers of dropped frames are in
+    UserError (scores and labels of different data). The numbers of dropped frames are in
     ``result.attrs["dropped"]`` (``{"ignore": n, "unscored": m}``).
     """
     _require(frames, FRAME_KEYS + ["label", "behavior", "intensity"], "frame table")
     _require(scores, FRAME_KEYS + ["score"], "score table")
     if scores.duplicated(FRAME_KEYS).any():
         dup = scores.loc[scores.duplicated(FRAME_KEYS), FRAME_KEYS].iloc[0].tolist()
-        raise ValueError(f"score table has several scores for frame (episode_id, t) = {dup}; expected one per frame")
+        raise UserError(f"score table has several scores for frame (episode_id, t) = {dup}; expected one per frame")
     joined = frames.merge(scores[FRAME_KEYS + ["score"]], on=FRAME_KEYS, how="outer", indicator=True)
     orphans = joined["_merge"] == "right_only"
     if orphans.any():
-        raise ValueError(
+        raise UserError(
             f"{int(orphans.sum())} scored frames have no label, e.g. (episode_id, t) = "
             f"{joined.loc[orphans, FRAME_KEYS].iloc[0].tolist()}; score the same split the labels come from"
         )
@@ -125,18 +126,16 @@ def binary_metrics(y: np.ndarray, s: np.ndarray) -> dict[str, float]:
     y = np.asarray(y)
     s = np.asarray(s, dtype=float)
     if y.shape != s.shape or y.ndim != 1:
-        raise ValueError(f"labels and scores must be 1-D of the same length, got shapes {y.shape} and {s.shape}")
+        raise UserError(f"labels and scores must be 1-D of the same length, got shapes {y.shape} and {s.shape}")
     if not np.isin(y, (0, 1)).all():
-        raise ValueError(
-            f"labels must be 0 (normal) or 1 (abnormal), got {sorted(set(np.unique(y).tolist()) - {0, 1})}"
-        )
+        raise UserError(f"labels must be 0 (normal) or 1 (abnormal), got {sorted(set(np.unique(y).tolist()) - {0, 1})}")
     if not np.isfinite(s).all():
-        raise ValueError(
+        raise UserError(
             f"{int((~np.isfinite(s)).sum())} scores are NaN or infinite; drop unscored frames first (join_scores)"
         )
     n_abnormal = int(y.sum())
     if n_abnormal == 0 or n_abnormal == len(y):
-        raise ValueError(
+        raise UserError(
             f"metrics need both normal and abnormal frames, got {len(y) - n_abnormal} normal and {n_abnormal} abnormal"
         )
     y = y.astype(int)
@@ -152,12 +151,12 @@ def intensity_bin(intensity: np.ndarray, bins: dict[str, tuple[float, float]] = 
     """Name of the bin of each intensity in [0, 1]: ``low <= i < high``, the last bin closed at its high end."""
     x = np.asarray(intensity, dtype=float)
     if not ((x >= 0) & (x <= 1)).all():
-        raise ValueError(f"intensities must lie in [0, 1], got range [{np.nanmin(x)}, {np.nanmax(x)}]")
+        raise UserError(f"intensities must lie in [0, 1], got range [{np.nanmin(x)}, {np.nanmax(x)}]")
     last = len(bins) - 1
     inside = [(x >= lo) & ((x < hi) | (k == last) & (x == hi)) for k, (lo, hi) in enumerate(bins.values())]
     out = np.select(inside, list(bins), default="")
     if (out == "").any():
-        raise ValueError(f"intensity bins {bins} do not cover intensity {x[out == ''][0]}; make them span [0, 1]")
+        raise UserError(f"intensity bins {bins} do not cover intensity {x[out == ''][0]}; make them span [0, 1]")
     return out.astype(object)
 
 
@@ -170,7 +169,7 @@ def _group_auroc(evaluated: pd.DataFrame, group: np.ndarray, order: Sequence[str
     label = evaluated["label"].to_numpy()
     normal, abnormal = label == NORMAL, label == ABNORMAL
     if not normal.any():
-        raise ValueError("per-group AUROC needs normal frames, and the evaluated frames have none")
+        raise UserError("per-group AUROC needs normal frames, and the evaluated frames have none")
     s = evaluated["score"].to_numpy(float)
     out = []
     for name in order:
@@ -241,7 +240,7 @@ def run_metrics(labels: pd.DataFrame, scores: pd.DataFrame) -> dict[str, pd.Data
         by_class.append(per_class_auroc(evaluated).assign(**key))
         by_intensity.append(per_intensity_auroc(evaluated).assign(**key))
     if not overall:
-        raise ValueError("score table has no rows")
+        raise UserError("score table has no rows")
     group_cols = RUN_KEYS + ["group", "auroc", "n_abnormal"]
     return {
         "overall": pd.DataFrame(overall),

@@ -14,6 +14,7 @@ import numpy as np
 import pandas as pd
 from matplotlib.lines import Line2D
 
+from saber_sim.errors import UserError
 from saber_sim.metrics import frame_table
 from saber_sim.render import (
     FIG_WIDTH,
@@ -44,15 +45,13 @@ def plot_roc(curves: dict[str, tuple[np.ndarray, np.ndarray, float]], out_path: 
     """All models' ROC curves in one figure; `curves` maps a model name to (fpr, tpr, auroc)."""
     check_suffix(out_path, FORMATS)
     if not curves:
-        raise ValueError("plot_roc needs at least one curve")
+        raise UserError("plot_roc needs at least one curve")
     fig = new_figure(5.5, 5.2)
     ax = fig.add_subplot()
     for name, (fpr, tpr, auroc) in curves.items():
         fpr, tpr = np.asarray(fpr, float), np.asarray(tpr, float)
         if fpr.shape != tpr.shape or fpr.ndim != 1:
-            raise ValueError(
-                f"curve {name!r}: fpr and tpr must be 1-D of equal length, got {fpr.shape} and {tpr.shape}"
-            )
+            raise UserError(f"curve {name!r}: fpr and tpr must be 1-D of equal length, got {fpr.shape} and {tpr.shape}")
         ax.plot(fpr, tpr, linewidth=1.8, label=f"{name} (AUROC {auroc:.3f})")
     ax.plot([0, 1], [0, 1], color="grey", linestyle="--", linewidth=1.0, label="chance")
     ax.set(
@@ -87,12 +86,12 @@ def plot_episode_scores(
     rows = episode_rows(table, episode_id)
     missing = {"episode_id", "t", "score"} - set(frame_scores.columns)
     if missing:
-        raise ValueError(f"frame_scores is missing columns {sorted(missing)}; expected episode_id, t, score")
+        raise UserError(f"frame_scores is missing columns {sorted(missing)}; expected episode_id, t, score")
     frames = frame_table(rows).merge(rows.groupby("t", as_index=False)["time_s"].first(), on="t")
     scores = frame_scores.loc[frame_scores["episode_id"] == episode_id, ["t", "score"]]
     curve = frames.merge(scores, on="t", how="inner").dropna(subset=["score"])
     if curve.empty:
-        raise ValueError(f"frame_scores has no scores for the steps of episode {episode_id}")
+        raise UserError(f"frame_scores has no scores for the steps of episode {episode_id}")
 
     view = view_for(rows, geometry)
     fig, road_ax = road_figure(view, extra_height_in=SCORE_HEIGHT + MARGINS["bottom"] + 0.25)
@@ -130,9 +129,9 @@ def plot_latent(latents: np.ndarray, is_abnormal: np.ndarray, out_path: str | os
     z = np.asarray(latents, dtype=float)
     abnormal = np.asarray(is_abnormal, dtype=bool)
     if z.ndim != 2 or z.shape[1] < 2:
-        raise ValueError(f"latents must have shape (M, 2 or more), got {z.shape}")
+        raise UserError(f"latents must have shape (M, 2 or more), got {z.shape}")
     if abnormal.shape != (z.shape[0],):
-        raise ValueError(f"is_abnormal must have shape ({z.shape[0]},), got {abnormal.shape}")
+        raise UserError(f"is_abnormal must have shape ({z.shape[0]},), got {abnormal.shape}")
     title, axis, dims = "Latent space of test windows", ("z1", "z2"), z.shape[1]
     if dims > 2:
         centred = z - z.mean(axis=0)

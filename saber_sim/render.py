@@ -26,6 +26,7 @@ from PIL import Image
 
 from saber_sim.atomic import write_atomic
 from saber_sim.data.schema import ABNORMAL, IGNORE, NORMAL
+from saber_sim.errors import UserError
 
 if TYPE_CHECKING:
     from envs.road import RoadGeometry
@@ -66,21 +67,29 @@ class View:
 
 
 def episode_rows(table: pd.DataFrame, episode_id: int) -> pd.DataFrame:
-    """One episode's rows sorted by (t, vehicle_id); a ValueError listing valid ids if absent."""
+    """One episode's rows sorted by (t, vehicle_id); a UserError listing valid ids if absent."""
     rows = table[table["episode_id"] == episode_id]
     if rows.empty:
         ids = np.unique(table["episode_id"].to_numpy())
         shown = ", ".join(str(i) for i in ids[:8]) + (", ..." if len(ids) > 8 else "")
-        raise ValueError(f"episode {episode_id} is not in the table; valid episode ids ({len(ids)}): {shown or 'none'}")
+        raise UserError(f"episode {episode_id} is not in the table; valid episode ids ({len(ids)}): {shown or 'none'}")
     return rows.sort_values(["t", "vehicle_id"], kind="stable").reset_index(drop=True)
 
 
+def first_anomaly_episode(table: pd.DataFrame) -> int:
+    """The first episode with an acting vehicle, else the table's first episode."""
+    if table.empty:
+        raise UserError("the table has no rows, so no episode to draw")
+    acting = table[table["behavior"] != "normal"]
+    return int((acting if len(acting) else table)["episode_id"].iloc[0])
+
+
 def check_suffix(out_path: str | os.PathLike, allowed: Iterable[str]) -> str:
-    """The lower-case suffix of `out_path`; a ValueError naming the allowed ones otherwise."""
+    """The lower-case suffix of `out_path`; a UserError naming the allowed ones otherwise."""
     allowed = tuple(allowed)
     suffix = Path(out_path).suffix.lower()
     if suffix not in allowed:
-        raise ValueError(
+        raise UserError(
             f"unsupported output suffix {suffix or '(none)'!r} for {out_path}; use one of {', '.join(allowed)}"
         )
     return suffix
@@ -291,9 +300,9 @@ def render_episode(
     """
     suffix = check_suffix(out_path, _SUFFIXES)
     if fps <= 0:
-        raise ValueError(f"fps must be > 0, got {fps}")
+        raise UserError(f"fps must be > 0, got {fps}")
     if window is not None and window <= 0:
-        raise ValueError(f"window must be > 0 metres or None, got {window}")
+        raise UserError(f"window must be > 0 metres or None, got {window}")
     rows = episode_rows(table, episode_id)
     title = episode_title(rows)
     if suffix == ".png":

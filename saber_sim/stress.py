@@ -13,24 +13,26 @@ instance) are passed in as ``sections``.
 from __future__ import annotations
 
 import importlib
-import json
+import importlib.machinery
+import importlib.util
 import math
 import re
+import sys
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
 from envs.layouts import LAYOUTS
-from envs.road import RoadGeometry
 from policies.behaviour import REGISTRY, Behaviour, EgoPlacement, register
-from policies.driver import DriverDistribution
-from saber_sim.atomic import write_text
+from saber_sim.atomic import atomic_dir, check_output_dir, write_text
 from saber_sim.data.generator import generate_tables
-from saber_sim.data.presets import Preset, customise
-from saber_sim.evaluation import plain, write_parquet
+from saber_sim.data.presets import Preset, customise, preset_from_config
+from saber_sim.errors import UserError
+from saber_sim.evaluation import write_parquet
+from saber_sim.jsonable import json_format, plain, write_json
 from saber_sim.metrics import INTENSITY_BINS, frame_table, run_metrics, table1, table3, to_markdown
 from saber_sim.models import detector_from_checkpoint
 from saber_sim.models.base import Detector
@@ -45,28 +47,33 @@ STRESS_STREAM = int.from_bytes(b"stress", "big")
 
 
 # -- plug-ins --------------------------------------------------------------------------------
-def load_behaviour(spec: str) -> type[Behaviour]:
+def load_behaviour(spec: str, folder: str | Path | None = None) -> type[Behaviour]:
     """The behaviour class named by ``"package.module:ClassName"``, validated and registered.
+
+    The module is imported as usual; only if its top-level package is not importable is it
+    looked up in ``folder`` (the CLI passes the current folder), and nothing else is: the
+    import path is not changed, so a file there never shadows a module the project imports.
+    A plug-in is code: importing it runs it with the user's rights, like any Python import.
 
     Each problem (malformed spec, import error, missing attribute, not a behaviour, bad
     name, no ``control``, unknown layouts, bad ``duration_range``, a name taken by another
-    class) is a ValueError of one line naming the spec, the problem and the fix.
+    class) is a UserError of one line naming the spec, the problem and the fix.
     """
     import policies.anomalies  # noqa: F401  (the built-ins first, so name clashes show)
 
     module_name, _, attr = spec.partition(":")
     if not module_name or not attr or ":" in attr:
-        raise ValueError(f"anomaly spec {spec!r} is malformed; write it as 'package.module:ClassName'")
+        raise UserError(f"anomaly spec {spec!r} is malformed; write it as 'package.module:ClassName'")
     try:
-        module = importlib.import_module(module_name)
+        module = _import(module_name, folder)
     except ModuleNotFoundError as err:
         if err.name is not None and (module_name == err.name or module_name.startswith(err.name + ".")):
-            raise ValueError(
+            raise UserError(
                 f"{spec}: cannot import module {module_name!r} ({err}); install it or add its folder to PYTHONPATH"
             ) from None
-        raise ValueError(f"{spec}: importing {module_name!r} failed ({err}); install what it imports") from None
+        raise UserError(f"{spec}: importing {module_name!r} failed ({err}); install what it imports") from None
     except Exception as err:  # the plug-in's own code failed on import
-        raise ValueError(
+        raise UserError(
             f"{spec}: importing {module_name!r} raised {type(err).__name__}: {err}; fix the module"
         ) from None
     obj = module
@@ -77,7 +84,7 @@ def load_behaviour(spec: str) -> type[Behaviour]:
                 for k, v in vars(module).items()
                 if isinstance(v, type) and issubclass(v, Behaviour) and v.__module__ == module.__name__
             )
-            raise ValueError(
+            raise UserError(
                 f"{spec}: module {module_name!r} has no attribute {attr!r}; "
                 f"behaviour classes defined there: {found or 'none'}"
             )
@@ -85,10 +92,26 @@ def load_behaviour(spec: str) -> type[Behaviour]:
     cls = _validated(spec, obj)
     registered = REGISTRY.get(cls.name)
     if registered is not None and _qualified(registered) != _qualified(cls):
-        raise ValueError(
+        raise UserError(
             f"{spec}: behaviour name {cls.name!r} is taken by {_qualified(registered)}; give the class another name"
         )
     return register(cls)
+
+
+def _import(module_name: str, folder: str | Path | None):
+    """``importlib.import_module(module_name)``, its top-level package taken from ``folder`` if not importable."""
+    top = module_name.split(".")[0]
+    if folder is not None and top not in sys.modules and importlib.util.find_spec(top) is None:
+        spec = importlib.machinery.PathFinder.find_spec(top, [str(folder)])
+        if spec is not None and spec.loader is not None:
+            module = importlib.util.module_from_spec(spec)
+            sys.modules[top] = module
+            try:
+                spec.loader.exec_module(module)
+            except BaseException:
+                del sys.modules[top]
+                raise
+    return importlib.import_module(module_name)
 
 
 def _qualified(cls: type) -> str:
@@ -96,38 +119,38 @@ def _qualified(cls: type) -> str:
 
 
 def _validated(spec: str, obj) -> type[Behaviour]:
-    """``obj`` if it is a usable behaviour class, else the ValueError of :func:`load_behaviour`."""
+    """``obj`` if it is a usable behaviour class, else the UserError of :func:`load_behaviour`."""
     if not (isinstance(obj, type) and issubclass(obj, Behaviour)) or obj is Behaviour:
-        raise ValueError(f"{spec}: {obj!r} is not a Behaviour subclass; subclass policies.behaviour.Behaviour")
+        raise UserError(f"{spec}: {obj!r} is not a Behaviour subclass; subclass policies.behaviour.Behaviour")
     name = obj.name
     if not isinstance(name, str) or not SNAKE_CASE.fullmatch(name) or name == "normal":
-        raise ValueError(
+        raise UserError(
             f"{spec}: name must be a snake_case string other than 'normal', got {name!r}; "
             f"set e.g. name = {re.sub(r'(?<!^)(?=[A-Z])', '_', obj.__name__).lower()!r}"
         )
     if obj.control is Behaviour.control:
-        raise ValueError(
+        raise UserError(
             f"{spec}: {obj.__name__} does not implement control(driver); return "
             "{'steering': rad, 'acceleration': m/s2} (or None to drive normally)"
         )
     layouts = obj.layouts
     if not isinstance(layouts, (tuple, list)) or not layouts:
-        raise ValueError(
+        raise UserError(
             f"{spec}: layouts must be a non-empty tuple of layout names, got {layouts!r}; "
             f"e.g. layouts = ('following',), from {sorted(LAYOUTS)}"
         )
     bad = [x for x in layouts if x not in LAYOUTS]
     if bad:
-        raise ValueError(f"{spec}: unknown layouts {bad}; choose from {sorted(LAYOUTS)}")
+        raise UserError(f"{spec}: unknown layouts {bad}; choose from {sorted(LAYOUTS)}")
     placement = obj.ego
     if not isinstance(placement, EgoPlacement):
-        raise ValueError(
+        raise UserError(
             f"{spec}: ego must be a policies.behaviour.EgoPlacement, got {placement!r}; e.g. "
             "ego = EgoPlacement(lanes=(0,), ahead=(-40.0, -25.0)) for an ego following it"
         )
     off = [x for x in placement.layouts or () if x not in layouts]
     if off:
-        raise ValueError(
+        raise UserError(
             f"{spec}: ego.layouts {off} are not among the behaviour's layouts {list(layouts)}; "
             "choose closed-loop layouts it acts in"
         )
@@ -140,32 +163,17 @@ def _validated(spec: str, obj) -> type[Behaviour]:
         and 0 < rng[0] <= rng[1]
     )
     if not ok:
-        raise ValueError(f"{spec}: duration_range must be (low, high) seconds with 0 < low <= high, got {rng!r}")
+        raise UserError(f"{spec}: duration_range must be (low, high) seconds with 0 < low <= high, got {rng!r}")
     return obj
 
 
 # -- generation config -----------------------------------------------------------------------
-def preset_from_config(config: dict) -> Preset:
-    """Rebuild a :class:`Preset` from a dataset meta's ``"config"`` (JSON: lists for tuples, dicts for parts)."""
-    unknown = sorted(set(config) - {f.name for f in fields(Preset)})
-    if unknown:
-        raise ValueError(f"generation config has unknown fields {unknown}; it comes from another saber-sim version")
-    kw = _tuples(config)
-    kw["road"] = RoadGeometry(**_tuples(config.get("road", {})))
-    kw["drivers"] = DriverDistribution(**_tuples(config.get("drivers", {})))
-    return Preset(**kw)
-
-
 def trained_preset(ckpt: dict, where: str | Path) -> Preset:
     """The generation preset stored in a run's checkpoint (its dataset's ``meta.json``)."""
     meta = ckpt.get("dataset")
     if not meta or "config" not in meta:
-        raise ValueError(f"{where} stores no dataset generation config; train it with train.py on a generated dataset")
+        raise UserError(f"{where} stores no dataset generation config; train it with train.py on a generated dataset")
     return preset_from_config(meta["config"])
-
-
-def _tuples(d: dict) -> dict:
-    return {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
 
 
 def default_normal_episodes(preset: Preset, episodes: int) -> int:
@@ -186,8 +194,7 @@ def stress_preset(
     base: Preset, behaviour: str, episodes: int, normal_episodes: int, intensity: tuple[float, float] | None = None
 ) -> Preset:
     """``base`` with only test episodes: ``normal_episodes`` normal, ``episodes`` of ``behaviour``."""
-    if episodes < 1 or normal_episodes < 0:
-        raise ValueError(f"need episodes >= 1 and normal episodes >= 0, got {episodes} and {normal_episodes}")
+    _check_counts(episodes, normal_episodes)
     return customise(
         base,
         train_episodes=0,
@@ -199,10 +206,20 @@ def stress_preset(
     )
 
 
+def _check_counts(episodes: int, normal_episodes: int | None) -> None:
+    ok = _count(episodes) and episodes >= 1 and (normal_episodes is None or _count(normal_episodes))
+    if not ok:
+        raise UserError(f"need episodes >= 1 and normal episodes >= 0 (integers), got {episodes} and {normal_episodes}")
+
+
+def _count(n) -> bool:
+    return isinstance(n, (int, np.integer)) and not isinstance(n, bool) and n >= 0
+
+
 def episode_entropy(seed: int) -> int:
     """Root entropy of the stress episodes' ``SeedSequence`` (see :data:`STRESS_STREAM`)."""
-    if not 0 <= seed < 2**64:
-        raise ValueError(f"seed must be in [0, 2**64), got {seed}")
+    if not _count(seed) or not seed < 2**64:
+        raise UserError(f"seed must be an integer in [0, 2**64), got {seed!r}")
     return STRESS_STREAM << 64 | seed
 
 
@@ -234,6 +251,8 @@ def stress_test(
     intensity: tuple[float, float] | None = None,
     progress: bool = False,
     sections: Mapping[str, ReportSection] | None = None,
+    overwrite: bool = False,
+    plugin_folder: str | Path | None = None,
 ) -> dict:
     """Score the run at ``checkpoint`` on new episodes of the plug-in ``behaviour_spec``; returns the report.
 
@@ -245,26 +264,32 @@ def stress_test(
     ``out/metrics.json``; ``out/metrics.md`` is :func:`stress_markdown` of it and
     ``out/scores.parquet`` the labelled frame scores) holds the paper's metrics (fractions),
     the frame counts, the AUROC per intensity bin and one entry per item of ``sections``.
+    ``out`` follows the output-folder rule of :mod:`saber_sim.atomic` (``overwrite`` replaces
+    only an earlier stress report) and is checked before any work; the plug-in's module is
+    looked up as :func:`load_behaviour` says, in ``plugin_folder``.
     """
+    _check_counts(episodes, normal_episodes)
+    entropy = episode_entropy(seed)
+    if out is not None:
+        check_output_dir(out, overwrite, is_stress_report, "stress report")
     path, ckpt = load_finished_run(checkpoint)
     meta = ckpt.get("dataset") or {}
     base = trained_preset(ckpt, path)
-    cls = load_behaviour(behaviour_spec)
+    cls = load_behaviour(behaviour_spec, plugin_folder)
     normal = default_normal_episodes(base, episodes) if normal_episodes is None else normal_episodes
     preset = stress_preset(base, cls.name, episodes, normal, intensity)
-    entropy = episode_entropy(seed)
     try:
         test = generate_tables(preset, entropy, progress=progress)["test"]
-    except ValueError as err:
-        raise ValueError(f"{behaviour_spec}: generating its episodes failed: {err}") from err
+    except UserError as err:
+        raise UserError(f"{behaviour_spec}: generating its episodes failed: {err}") from err
     detector = detector_from_checkpoint(ckpt)
     frames, _ = score_table(detector, test, float(meta["dt"]))
     labels = frame_table(test)
     run = {"model": detector.name, "seed": int(ckpt.get("seed", 0))}
     try:
         results = run_metrics(labels, frames.assign(**run))
-    except ValueError as err:
-        raise ValueError(f"{behaviour_spec}: no metrics on its episodes: {err}") from err
+    except UserError as err:
+        raise UserError(f"{behaviour_spec}: no metrics on its episodes: {err}") from err
     overall = results["overall"].iloc[0]
     scores = labels.merge(frames, on=["episode_id", "t"], how="left").assign(**run)
     report = {
@@ -295,12 +320,16 @@ def stress_test(
     report.update({key: section(stress) for key, section in (sections or {}).items()})
     report = plain(report)
     if out is not None:
-        out = Path(out)
-        out.mkdir(parents=True, exist_ok=True)
-        write_text(out / "metrics.json", json.dumps(report, indent=2, allow_nan=False) + "\n")
-        write_text(out / "metrics.md", stress_markdown(report))
-        write_parquet(out / "scores.parquet", scores)
+        with atomic_dir(out) as tmp:
+            write_json(tmp / "metrics.json", report)
+            write_text(tmp / "metrics.md", stress_markdown(report))
+            write_parquet(tmp / "scores.parquet", scores)
     return report
+
+
+def is_stress_report(folder: str | Path) -> bool:
+    """Whether ``folder`` holds a stress report's ``metrics.json``."""
+    return json_format(Path(folder) / "metrics.json") == FORMAT
 
 
 def stress_markdown(report: dict) -> str:

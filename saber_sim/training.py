@@ -9,14 +9,16 @@ under ``"training"``; it is marked ``"complete": True`` once training has finish
 
 from __future__ import annotations
 
+from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
+from saber_sim.atomic import check_output_file
 from saber_sim.data.io import read_dataset, read_meta
 from saber_sim.data.presets import Preset
+from saber_sim.errors import InputMissingError, OutputExistsError, UserError
 from saber_sim.features import FrameTensors, frame_tensors
+from saber_sim.jsonable import plain
 from saber_sim.models import detector_class, detector_from_checkpoint, load_checkpoint
 from saber_sim.models.base import Detector
 
@@ -29,20 +31,19 @@ def make_detector(
     name: str,
     *,
     epochs: int | None = None,
-    seed: int = 0,
-    device: str = "cpu",
+    seed: int | None = None,
+    device: str | None = None,
     progress: bool = True,
     **train_overrides: Any,
 ) -> Detector:
-    """A fresh detector by registry name, with training settings for torch models."""
+    """A fresh detector by registry name, with training settings for torch models (None: the model's default)."""
     cls = detector_class(name)
+    if epochs is not None and (not isinstance(epochs, int) or isinstance(epochs, bool) or epochs < 1):
+        raise UserError(f"--epochs must be an integer >= 1, got {epochs!r}")
     if not hasattr(cls, "default_train_config"):  # untrained baseline (CVM)
         return cls()
-    train = {"seed": seed, "device": device, "progress": progress, **train_overrides}
-    if epochs is not None:
-        if epochs < 1:
-            raise ValueError(f"--epochs must be >= 1, got {epochs}")
-        train["epochs"] = epochs
+    given = {"seed": seed, "device": device, "epochs": epochs}
+    train = {"progress": progress, **{k: v for k, v in given.items() if v is not None}, **train_overrides}
     return cls(train=train)
 
 
@@ -57,31 +58,43 @@ def train_run(
     data: str | Path,
     out: str | Path,
     *,
-    seed: int = 0,
+    seed: int | None = None,
     epochs: int | None = None,
-    device: str = "cpu",
+    device: str | None = None,
     resume: bool = False,
     progress: bool = True,
     **train_overrides: Any,
 ) -> Path:
-    """Train ``name`` on ``data``'s train split (val for early stopping and the threshold); returns the checkpoint."""
+    """Train ``name`` on ``data``'s train split (val for early stopping and the threshold); returns the checkpoint.
+
+    ``out`` is the run folder; its ``checkpoint.pt`` is refused if it exists, unless
+    ``resume``. A resumed run takes everything (model, seed, epochs, device, training
+    settings, dataset) from its checkpoint: a given ``seed``, ``epochs``, ``device`` or
+    override that differs from it, another model or another dataset is a
+    :class:`~saber_sim.errors.UserError`; a finished run is returned as it is. ``None``
+    means "not given" (for a new run: the model's default; seed 0).
+    """
     path = Path(out) / CHECKPOINT
     meta = read_meta(data)
-    if path.exists() and not resume:
-        raise FileExistsError(f"{path} exists; pass --resume to continue it or choose another --out")
-    previous = None
     if resume:
-        if not path.exists():
-            raise FileNotFoundError(f"--resume: no checkpoint at {path}")
+        if not path.is_file():
+            raise InputMissingError(f"--resume: no checkpoint at {path}; train without --resume first")
         previous = load_checkpoint(path)
-        check_compatible(previous, meta, path)
+        check_resumable(previous, path, name, meta, seed=seed, epochs=epochs, device=device, **train_overrides)
         if previous.get("complete"):
             return path
-        if previous["model"] != name:
-            raise ValueError(f"--resume: {path} is a {previous['model']!r} run, not {name!r}")
         det = detector_from_checkpoint(previous)
+        det.train_config.progress = progress
+        seed = previous.get("seed", det.train_config.seed)
     else:
+        if Path(out).exists() and not Path(out).is_dir():
+            raise UserError(f"{out} is a file; --out must name a run folder")
+        if path.exists():
+            raise OutputExistsError(f"{path} exists; pass --resume to continue it or choose another --out")
+        previous = None
         det = make_detector(name, epochs=epochs, seed=seed, device=device, progress=progress, **train_overrides)
+        seed = getattr(getattr(det, "train_config", None), "seed", 0 if seed is None else seed)
+    check_output_file(path, overwrite=resume)
     splits = load_splits(data)
     extra = {"dataset": meta, "seed": seed}
     if not hasattr(det, "training_state"):
@@ -97,9 +110,72 @@ def train_run(
             on_epoch_end=save_progress,
             resume=previous["training"] if previous else None,
         )
-        extra["history"] = [list(map(_plain, h)) for h in det.history]
+        extra["history"] = plain(det.history)
     det.save(path, **extra, complete=True)
     return path
+
+
+def check_resumable(
+    ckpt: dict, path: Path, name: str, meta: dict, *, seed=None, epochs=None, device=None, **train_overrides
+) -> None:
+    """A :class:`UserError` if resuming ``ckpt`` with these flags would change the run (see :func:`train_run`)."""
+    check_compatible(ckpt, meta, path)
+    trained_on = (ckpt.get("dataset") or {}).get("content_hash")
+    if trained_on != meta.get("content_hash"):
+        raise UserError(
+            f"--resume: {path} was trained on another dataset (content {str(trained_on)[:12]}, "
+            f"not {str(meta.get('content_hash'))[:12]}); give the dataset it was trained on"
+        )
+    if ckpt["model"] != name:
+        raise UserError(f"--resume: {path} is a {ckpt['model']!r} run, not {name!r}; drop --model's value or fix it")
+    stored = {**ckpt["config"].get("train", {}), "seed": ckpt.get("seed", ckpt["config"].get("train", {}).get("seed"))}
+    given = {"seed": seed, "epochs": epochs, "device": device, **train_overrides}
+    clash = {k: (v, stored[k]) for k, v in given.items() if v is not None and k in stored and v != stored[k]}
+    if clash:
+        pairs = ", ".join(f"--{k.replace('_', '-')} {v!r} (the run has {s!r})" for k, (v, s) in clash.items())
+        state = "finished" if ckpt.get("complete") else "interrupted"
+        raise UserError(
+            f"--resume: {pairs} contradicts the {state} run in {path}; a resumed run takes everything from its "
+            "checkpoint: drop those flags, or train a new run in another --out"
+        )
+
+
+def train_runs(
+    models: Sequence[str],
+    seeds: Iterable[int],
+    data: str | Path,
+    runs_dir: str | Path,
+    *,
+    epochs: int | None = None,
+    device: str | None = None,
+    progress: bool = True,
+) -> list[Path]:
+    """Train every model with every seed into ``runs_dir/<model>-seed<k>``; returns the run folders.
+
+    A run whose checkpoint exists is resumed (or, finished, reused) under the rules of
+    :func:`train_run`. Every model name is checked before the first run starts.
+    """
+    seeds = list(seeds)
+    if not models or not seeds:
+        raise UserError(f"need at least one model and one seed, got models {list(models)} and seeds {seeds}")
+    for model in models:
+        detector_class(model)
+    runs = []
+    for model in models:
+        for seed in seeds:
+            run = Path(runs_dir) / f"{model}-seed{seed}"
+            train_run(
+                model,
+                data,
+                run,
+                seed=seed,
+                epochs=epochs,
+                device=device,
+                resume=(run / CHECKPOINT).exists(),
+                progress=progress,
+            )
+            runs.append(run)
+    return runs
 
 
 def checkpoint_path(run: str | Path) -> Path:
@@ -113,7 +189,7 @@ def load_finished_run(run: str | Path) -> tuple[Path, dict]:
     path = checkpoint_path(run)
     ckpt = load_checkpoint(path)
     if not ckpt.get("complete", True):
-        raise ValueError(f"{path} is an unfinished training run; finish it with train.py --resume")
+        raise UserError(f"{path} is an unfinished training run; finish it with train.py --resume")
     return path, ckpt
 
 
@@ -123,11 +199,7 @@ def check_compatible(ckpt: dict, meta: dict, where: str | Path) -> None:
     bad = [k for k in COMPATIBLE if trained.get(k) != meta.get(k)]
     if bad:
         pairs = ", ".join(f"{k}: trained {trained.get(k)!r} vs data {meta.get(k)!r}" for k in bad)
-        raise ValueError(f"{where} does not match the dataset ({pairs}); score data of the preset it was trained on")
-
-
-def _plain(x):
-    return None if x is None else float(x) if np.isfinite(x) else None
+        raise UserError(f"{where} does not match the dataset ({pairs}); score data of the preset it was trained on")
 
 
 def detector_and_preset(
@@ -142,13 +214,13 @@ def detector_and_preset(
     from saber_sim.stress import trained_preset
 
     if (checkpoint is None) == (model is None):
-        raise ValueError("give either a checkpoint (a trained run) or an untrained model, not both or neither")
+        raise UserError("give either a checkpoint (a trained run) or an untrained model, not both or neither")
     if checkpoint is not None:
         if preset is not None:
-            raise ValueError("--preset goes with --model; a checkpoint's scenes follow its stored dataset config")
+            raise UserError("--preset goes with --model; a checkpoint's scenes follow its stored dataset config")
         path, ckpt = load_finished_run(checkpoint)
         return detector_from_checkpoint(ckpt), trained_preset(ckpt, path)
     cls = detector_class(model)
     if hasattr(cls, "default_train_config"):
-        raise ValueError(f"{model} must be trained first (train.py --model {model}); pass its run as --checkpoint")
+        raise UserError(f"{model} must be trained first (train.py --model {model}); pass its run as --checkpoint")
     return cls(), get_preset(preset or "maad")

@@ -12,7 +12,7 @@ import pytest
 import policies.anomalies  # noqa: F401  (registers the built-in behaviours)
 from policies.behaviour import MAAD_CODES, REGISTRY
 from saber_sim.data.generator import generate_tables
-from saber_sim.data.maad import COLUMNS, MAAD_GEOMETRY, export_maad, load_maad
+from saber_sim.data.maad import COLUMNS, MAAD_GEOMETRY, MARKER, export_maad, load_maad
 from saber_sim.data.presets import customise, get_preset
 from saber_sim.data.schema import COLUMNS as SCHEMA
 from saber_sim.data.schema import LANE_NODE_COLUMNS
@@ -39,7 +39,7 @@ def _sorted(df: pd.DataFrame) -> pd.DataFrame:
 
 def test_export_writes_maads_text_format(generated, exported):
     _, tables = generated
-    assert sorted(p.name for p in exported.iterdir()) == ["test", "train", "val"]
+    assert sorted(p.name for p in exported.iterdir()) == [MARKER, "test", "train", "val"]
     test_files = sorted(p.name for p in (exported / "test").iterdir())
     kinds = tables["test"].groupby("episode_id")["behavior"].agg(lambda b: (b != "normal").any())
     assert test_files == sorted(f"{'abnormal' if a else 'normal'}_{e:06d}.txt" for e, a in kinds.items())
@@ -95,7 +95,7 @@ def test_export_refuses_existing_output_and_overwrites_atomically(generated, exp
     small = {s: df[df["episode_id"] == df["episode_id"].min()] for s, df in tables.items() if s != "val"}
     export_maad(small, exported.parent / "small")
     export_maad(small, exported.parent / "small", overwrite=True)
-    assert sorted(p.name for p in (exported.parent / "small").iterdir()) == ["test", "train"]
+    assert sorted(p.name for p in (exported.parent / "small").iterdir()) == [MARKER, "test", "train"]
     assert not [p for p in exported.parent.iterdir() if p.name.startswith(".")]  # no temp folders left
     bad = {**small, "test": small["test"].assign(label=5)}
     with pytest.raises(ValueError, match="label codes \\[5\\]"):

@@ -511,10 +511,10 @@ def test_stress_runs_are_seeded_and_take_extra_report_sections(cvm_run):
 
 
 def test_bad_labels_and_bad_checkpoints_are_clear_one_line_cli_errors(cvm_run, plugin_dir, tmp_path, capsys):
-    with pytest.raises(ValueError, match="stress_zoo:BadLabels: generating its episodes failed.*returned label 7"):
+    with pytest.raises(ValueError, match=r"stress_zoo:BadLabels: generating its episodes failed.*label\(\) returned 7"):
         stress_test(cvm_run, "stress_zoo:BadLabels", episodes=1, normal_episodes=0)
     cases = [
-        (["--checkpoint", str(cvm_run), "--anomaly", "stress_zoo:BadLabels"], "label 7; labels are 0, 1 or 2"),
+        (["--checkpoint", str(cvm_run), "--anomaly", "stress_zoo:BadLabels"], "returned 7; expected 0 normal"),
         (["--checkpoint", str(cvm_run), "--anomaly", "stress_zoo:NoControl"], "does not implement control"),
         (["--checkpoint", str(tmp_path), "--anomaly", PLUGINS["Reversing"]], "no checkpoint at"),
         (

@@ -7,13 +7,14 @@ seed and preset whatever the number of worker processes.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import multiprocessing as mp
 import os
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from importlib import metadata
-from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -21,14 +22,17 @@ from tqdm.auto import tqdm
 
 from envs.divided_highway import DividedHighwayEnv
 from envs.layouts import NORMAL_LAYOUTS
-from policies.behaviour import IGNORE_BEFORE, Behaviour, get_behaviour
-from saber_sim.atomic import atomic_dir
+from policies.behaviour import IGNORE_BEFORE, Behaviour, BehaviourError, call_hook, get_behaviour
+from saber_sim.atomic import output_dir
+from saber_sim.data.io import is_dataset
 from saber_sim.data.presets import Preset
 from saber_sim.data.recorder import Recorder
-from saber_sim.data.schema import ABNORMAL, IGNORE, NORMAL
+from saber_sim.data.schema import ABNORMAL, DATASET_FORMAT, IGNORE, NORMAL, SPLITS, check_values, value_limits
+from saber_sim.errors import UserError
 
-SPLITS = ("train", "val", "test")
 MAX_REDRAWS = 50
+#: worker processes allowed per CPU: more only queue for the cores and cost memory
+MAX_WORKERS_PER_CPU = 4
 
 
 @dataclass(frozen=True)
@@ -103,6 +107,20 @@ def make_env(preset: Preset) -> DividedHighwayEnv:
     return DividedHighwayEnv(config=base_config(preset))
 
 
+def _episode_errors(run: Callable[..., pd.DataFrame]) -> Callable[..., pd.DataFrame]:
+    """Make a behaviour's failure in an episode a UserError naming the episode (it pickles across workers)."""
+
+    @functools.wraps(run)
+    def wrapped(preset: Preset, task: EpisodeTask, *args, **kwargs) -> pd.DataFrame:
+        try:
+            return run(preset, task, *args, **kwargs)
+        except BehaviourError as err:
+            raise UserError(f"episode {task.episode_id} ({task.split}, {task.behaviour}): {err}") from None
+
+    return wrapped
+
+
+@_episode_errors
 def run_episode(preset: Preset, task: EpisodeTask, env: DividedHighwayEnv | None = None) -> pd.DataFrame:
     """Simulate and record one episode, re-drawing (in its own stream) normal scenes that go wrong.
 
@@ -120,7 +138,11 @@ def run_episode(preset: Preset, task: EpisodeTask, env: DividedHighwayEnv | None
         df = None if config is None else _simulate(env, preset, task, config, env_seed)
         if df is not None:
             return df
-    raise RuntimeError(f"episode {task.episode_id} ({task.behaviour}): no valid scene in {MAX_REDRAWS} draws")
+    raise UserError(
+        f"episode {task.episode_id} ({task.behaviour}): no valid scene in {MAX_REDRAWS} draws (vehicles crashed or "
+        "left the road before the onset, or the behaviour's ready() never held); check the preset's road, traffic "
+        "and durations, or the behaviour"
+    )
 
 
 def _when_ready(env: DividedHighwayEnv, preset: Preset, config: dict, env_seed: int) -> dict | None:
@@ -142,7 +164,7 @@ def _when_ready(env: DividedHighwayEnv, preset: Preset, config: dict, env_seed: 
     longest = preset.episode_duration[1]
     for t in range(int(round(longest * preset.policy_frequency))):
         now = t * preset.dt
-        if now >= scene["onset"] and cls.ready(subject, partner):
+        if now >= scene["onset"] and call_hook(cls, "ready", subject, partner):
             tail = config["duration"] - scene["onset"] - scene["behaviour_duration"]
             active = min(scene["behaviour_duration"], longest - now - tail)
             if active < 1.0:
@@ -209,32 +231,52 @@ def _empty() -> pd.DataFrame:
 
 
 def generate(
-    preset: Preset, seed: int, out: str | os.PathLike, workers: int = 1, overwrite: bool = False, progress: bool = True
+    preset: Preset,
+    seed: int,
+    out: str | os.PathLike,
+    workers: int = 1,
+    overwrite: bool = False,
+    progress: bool = True,
+    maad: bool = False,
 ) -> dict:
-    """Write ``out/{train,val,test}.parquet`` and ``out/meta.json``; returns the meta dict.
+    """Write ``out/{train,val,test}.parquet`` and ``out/meta.json`` (and ``out/maad/`` with ``maad``); returns the meta.
 
-    The files are written to a temporary folder beside ``out`` and moved into place at the
-    end, so an interrupted run leaves no half-written dataset.
+    ``out`` follows the output-folder rule of :mod:`saber_sim.atomic`: an existing folder is
+    refused unless ``overwrite``, and even then only a saber-sim dataset (a ``meta.json``) is
+    replaced. Everything is written to a temporary folder beside ``out``, created before the
+    first episode runs (so an unwritable ``out`` fails at once), and moved into place at the
+    end: an interrupted run leaves no dataset, and the next run removes its leftovers.
     """
-    out = Path(out)
-    if out.exists() and not overwrite:
-        raise FileExistsError(f"output {out} exists; pass --overwrite to replace it or choose another --out")
-    try:
-        out.parent.mkdir(parents=True, exist_ok=True)
-    except OSError as err:
-        raise PermissionError(f"cannot create {out.parent} ({err.strerror}); choose another --out") from None
-    if not os.access(out.parent, os.W_OK):
-        raise PermissionError(f"cannot write to {out.parent}; choose a writable --out")
-    tables = generate_tables(preset, seed, workers, progress)
-    with atomic_dir(out) as tmp:
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise UserError(f"seed must be an integer >= 0, got {seed!r}")
+    check_workers(workers)
+    preset = preset.validate()
+    with output_dir(out, overwrite, is_dataset, "dataset") as tmp:
+        tables = generate_tables(preset, seed, workers, progress)
+        road = preset.road
+        for split, df in tables.items():
+            check_values(df, value_limits(road.length, road.paved_half_width), f"generated {split} split")
         hashes = {}
         for split, df in tables.items():
             path = tmp / f"{split}.parquet"
             df.to_parquet(path, index=False, engine="pyarrow", compression="zstd")
             hashes[f"{split}.parquet"] = hashlib.sha256(path.read_bytes()).hexdigest()
         meta = dataset_meta(preset, seed, tables, hashes)
+        if maad:
+            from saber_sim.data.maad import write_maad
+
+            write_maad(tables, tmp / "maad")
         (tmp / "meta.json").write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n")
     return meta
+
+
+def check_workers(workers: int) -> None:
+    """Worker processes must be an integer from 1 to :data:`MAX_WORKERS_PER_CPU` per CPU."""
+    limit = MAX_WORKERS_PER_CPU * (os.cpu_count() or 1)
+    if isinstance(workers, bool) or not isinstance(workers, int) or not 1 <= workers <= limit:
+        raise UserError(
+            f"--workers must be an integer from 1 to {limit} ({MAX_WORKERS_PER_CPU} per CPU), got {workers!r}"
+        )
 
 
 def dataset_meta(preset: Preset, seed: int, tables: dict[str, pd.DataFrame], hashes: dict[str, str]) -> dict:
@@ -255,7 +297,7 @@ def dataset_meta(preset: Preset, seed: int, tables: dict[str, pd.DataFrame], has
             "acting_rows": int(len(acting)),
         }
     return {
-        "format": "saber-sim-dataset-v1",
+        "format": DATASET_FORMAT,
         "preset": preset.id,
         "preset_name": preset.name,
         "preset_version": preset.version,

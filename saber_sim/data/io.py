@@ -1,44 +1,123 @@
-"""Read a generated dataset folder: ``{train,val,test}.parquet`` and ``meta.json``."""
+"""Read a generated dataset folder: ``{train,val,test}.parquet`` and ``meta.json``, validated.
+
+Reading checks, before any table is used: ``meta.json`` is a saber-sim dataset's (its format,
+the fields later steps use, a road geometry and step that can be built); each parquet file's
+sha256 is the one ``meta.json`` records (a corrupt or edited file is refused, even one that
+still parses); every row follows the schema with finite values in the ranges of
+:func:`saber_sim.data.schema.value_limits` for the dataset's road. Each problem is
+a one-line :class:`~saber_sim.errors.UserError` naming the file.
+"""
 
 from __future__ import annotations
 
+import hashlib
 import json
+import math
 from pathlib import Path
 
 import pandas as pd
 
 from envs.road import RoadGeometry
-from saber_sim.data.schema import conform
+from saber_sim.data.schema import DATASET_FORMAT, SPLITS, check_values, conform, value_limits
+from saber_sim.errors import InputMissingError, UserError, user_errors
 
-SPLITS = ("train", "val", "test")
-DATASET_FORMAT = "saber-sim-dataset-v1"
+__all__ = ["SPLITS", "DATASET_FORMAT", "read_meta", "read_dataset", "is_dataset", "dataset_geometry", "dataset_dt"]
+
+#: meta.json fields later steps read, and their JSON types
+META_FIELDS: dict[str, type | tuple[type, ...]] = {
+    "format": str,
+    "preset": str,
+    "preset_name": str,
+    "preset_version": int,
+    "seed": int,
+    "config": dict,
+    "dt": (int, float),
+    "counts": dict,
+    "files": dict,
+    "content_hash": str,
+}
+REGENERATE = "regenerate it with `saber-sim generate`"
+
+
+def is_dataset(folder: str | Path) -> bool:
+    """Whether ``folder`` holds a saber-sim dataset's ``meta.json`` (by its format string; contents unchecked)."""
+    try:
+        return json.loads((Path(folder) / "meta.json").read_text()).get("format") == DATASET_FORMAT
+    except (OSError, ValueError, AttributeError):
+        return False
 
 
 def read_meta(folder: str | Path) -> dict:
-    """The dataset's ``meta.json``; a clear error if the folder is not a saber-sim dataset."""
+    """The dataset's ``meta.json``, validated; a one-line :class:`UserError` if the folder is not a usable dataset."""
     path = Path(folder) / "meta.json"
     if not path.is_file():
-        raise FileNotFoundError(
+        raise InputMissingError(
             f"{folder} is not a saber-sim dataset (no meta.json); create one with `saber-sim generate`"
         )
-    meta = json.loads(path.read_text())
-    if meta.get("format") != DATASET_FORMAT:
-        raise ValueError(f"{path}: unsupported dataset format {meta.get('format')!r}, expected {DATASET_FORMAT!r}")
+    try:
+        meta = json.loads(path.read_text())
+    except (UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise UserError(f"{path} is not valid JSON ({err}); {REGENERATE}") from None
+    if not isinstance(meta, dict) or meta.get("format") != DATASET_FORMAT:
+        found = meta.get("format") if isinstance(meta, dict) else type(meta).__name__
+        raise UserError(f"{path}: unsupported dataset format {found!r}, expected {DATASET_FORMAT!r}; {REGENERATE}")
+    for key, kind in META_FIELDS.items():
+        if not isinstance(meta.get(key), kind) or isinstance(meta.get(key), bool):
+            raise UserError(f"{path}: field {key!r} is missing or is not {_names(kind)}; {REGENERATE}")
+    if not (math.isfinite(meta["dt"]) and meta["dt"] > 0):
+        raise UserError(f"{path}: dt must be a positive number of seconds, got {meta['dt']!r}; {REGENERATE}")
+    road = meta["config"].get("road")
+    if not isinstance(road, dict):
+        raise UserError(f"{path}: config.road is missing; {REGENERATE}")
+    with user_errors(f"{path}: config.road is not a road geometry: "):
+        RoadGeometry(**road)
     return meta
 
 
-def read_dataset(folder: str | Path, splits: tuple[str, ...] = SPLITS) -> dict[str, pd.DataFrame]:
-    """The requested splits as tables in the dataset schema."""
-    read_meta(folder)
+def _names(kind) -> str:
+    kinds = kind if isinstance(kind, tuple) else (kind,)
+    return " or ".join({dict: "a JSON object", str: "a string", int: "an integer", float: "a number"}[k] for k in kinds)
+
+
+def read_dataset(folder: str | Path, splits: tuple[str, ...] = SPLITS, verify: bool = True) -> dict[str, pd.DataFrame]:
+    """The requested splits as tables in the dataset schema, checked as the module docstring says.
+
+    ``verify=False`` skips the sha256 comparison (for a dataset edited on purpose); the value
+    checks always run.
+    """
+    meta = read_meta(folder)
+    road = dataset_geometry(folder)
+    limits = value_limits(road.length, road.paved_half_width)
     out = {}
     for split in splits:
         if split not in SPLITS:
-            raise ValueError(f"unknown split {split!r}; choose from {SPLITS}")
+            raise UserError(f"unknown split {split!r}; choose from {SPLITS}")
         path = Path(folder) / f"{split}.parquet"
         if not path.is_file():
-            raise FileNotFoundError(f"{path} is missing; regenerate the dataset")
-        out[split] = conform(pd.read_parquet(path))
+            raise InputMissingError(f"{path} is missing or not a file; {REGENERATE}")
+        if verify:
+            _check_hash(path, meta)
+        try:
+            raw = pd.read_parquet(path)
+        except Exception as err:  # pyarrow raises several types for unreadable files
+            raise UserError(
+                f"{path} is not a readable parquet file ({type(err).__name__}: {err}); {REGENERATE}"
+            ) from None
+        with user_errors(f"{path}: "):
+            df = conform(raw)
+        check_values(df, limits, str(path))
+        out[split] = df
     return out
+
+
+def _check_hash(path: Path, meta: dict) -> None:
+    expected = meta["files"].get(path.name)
+    digest = hashlib.sha256(path.read_bytes()).hexdigest()
+    if digest != expected:
+        raise UserError(
+            f"{path} does not match the sha256 in meta.json: the file is corrupt or was changed after generation; "
+            f"{REGENERATE}"
+        )
 
 
 def dataset_geometry(folder: str | Path) -> RoadGeometry:

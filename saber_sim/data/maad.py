@@ -29,6 +29,7 @@ To read back :func:`export_maad`'s output pass the dataset's geometry and ``tran
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import warnings
@@ -40,9 +41,10 @@ import pandas as pd
 
 from envs.road import RoadGeometry, build_network
 from policies.behaviour import MAAD_CODES, MAAD_ELSE
-from saber_sim.atomic import atomic_dir
-from saber_sim.data.io import SPLITS
-from saber_sim.data.schema import ABNORMAL, IGNORE, NORMAL, conform
+from saber_sim.atomic import output_dir
+from saber_sim.data.schema import ABNORMAL, IGNORE, NORMAL, SPLITS, conform
+from saber_sim.errors import UserError
+from saber_sim.jsonable import json_format
 from saber_sim.lanes import BLOCK, LaneGraph
 
 COLUMNS = ("frame-id", "timestamp", "agent-id", "x", "y", "major-label", "minor-label")
@@ -54,6 +56,9 @@ KEYS = ["episode_id", "t", "vehicle_id"]
 FILE_PATTERN = re.compile(r"^(normal|abnormal)_(\d+)\.txt$")
 STILL = 1e-6  #: [m/s] below this speed the heading is carried over from the last motion
 TIMESTAMP_TOLERANCE = 0.01  #: relative spread allowed between a scene's and the folder's step [s]
+#: hidden file that marks a folder as a saber-sim MAAD export (MAAD's reader and :func:`load_maad` skip it)
+MARKER = ".saber-sim-maad.json"
+EXPORT_FORMAT = "saber-sim-maad-export-v1"
 
 
 @dataclass(frozen=True)
@@ -67,11 +72,9 @@ class Affine:
         a = np.asarray(self.matrix, dtype=float)
         b = np.asarray(self.offset, dtype=float)
         if a.shape != (2, 2) or b.shape != (2,) or not np.isfinite(a).all() or not np.isfinite(b).all():
-            raise ValueError(
-                f"Affine needs a finite 2x2 matrix and a 2-vector offset, got {self.matrix}, {self.offset}"
-            )
+            raise UserError(f"Affine needs a finite 2x2 matrix and a 2-vector offset, got {self.matrix}, {self.offset}")
         if abs(np.linalg.det(a)) < 1e-12:
-            raise ValueError(f"Affine matrix {self.matrix} is singular; it must be invertible")
+            raise UserError(f"Affine matrix {self.matrix} is singular; it must be invertible")
 
     def apply(self, points: np.ndarray) -> np.ndarray:
         """Transform (M, 2) points."""
@@ -91,28 +94,49 @@ MAAD_FRAME = Affine(matrix=((1.0, 0.0), (0.0, -1.0)), offset=(0.0, 33.0))
 def export_maad(tables: dict[str, pd.DataFrame], out_dir: str | os.PathLike, overwrite: bool = False) -> Path:
     """Write ``out_dir/{train,val,test}/`` in MAAD's text format (see the module docstring); returns ``out_dir``.
 
-    ``train`` and ``test`` are required; an empty ``val`` table writes no ``val/``. The files
-    are written to a temporary folder beside ``out_dir`` and moved into place at the end; an
-    existing ``out_dir`` is refused unless ``overwrite``.
+    ``train`` and ``test`` are required; an empty ``val`` table writes no ``val/``. ``out_dir``
+    follows the output-folder rule of :mod:`saber_sim.atomic`: an existing folder is refused
+    unless ``overwrite``, and even then only an earlier export (recognised by its
+    :data:`MARKER` file) is replaced. The files are written to a temporary folder beside
+    ``out_dir`` and moved into place at the end.
     """
-    out = Path(out_dir)
+    scenes = _all_scene_files(tables)
+    with output_dir(out_dir, overwrite, is_maad_export, "MAAD export") as tmp:
+        _write_scenes(scenes, tmp)
+    return Path(out_dir)
+
+
+def write_maad(tables: dict[str, pd.DataFrame], folder: str | os.PathLike) -> Path:
+    """Write the export of :func:`export_maad` into ``folder``, which must not exist (e.g. inside a new dataset)."""
+    folder = Path(folder)
+    folder.mkdir()
+    _write_scenes(_all_scene_files(tables), folder)
+    return folder
+
+
+def is_maad_export(folder: str | os.PathLike) -> bool:
+    """Whether ``folder`` is a MAAD export written by saber-sim (it holds :data:`MARKER`)."""
+    return json_format(Path(folder) / MARKER) == EXPORT_FORMAT
+
+
+def _all_scene_files(tables: dict[str, pd.DataFrame]) -> dict[str, dict[str, str]]:
     unknown = sorted(set(tables) - set(SPLITS))
     missing = [s for s in REQUIRED_SPLITS if s not in tables]
     if unknown or missing:
-        raise ValueError(
+        raise UserError(
             f"export_maad got splits {sorted(tables)}; expected {list(REQUIRED_SPLITS)} and optionally 'val'"
         )
-    if out.exists() and not overwrite:
-        raise FileExistsError(f"MAAD export {out} exists; pass overwrite=True (--overwrite) or choose another folder")
-    scenes = {split: _scene_files(split, df) for split, df in tables.items()}
-    with atomic_dir(out) as tmp:
-        for split, files in scenes.items():
-            if not files:
-                continue
-            (tmp / split).mkdir()
-            for name, text in files.items():
-                (tmp / split / name).write_text(text)
-    return out
+    return {split: _scene_files(split, df) for split, df in tables.items()}
+
+
+def _write_scenes(scenes: dict[str, dict[str, str]], folder: Path) -> None:
+    for split, files in scenes.items():
+        if not files:
+            continue
+        (folder / split).mkdir()
+        for name, text in files.items():
+            (folder / split / name).write_text(text)
+    (folder / MARKER).write_text(json.dumps({"format": EXPORT_FORMAT}) + "\n")
 
 
 def _scene_files(split: str, df: pd.DataFrame) -> dict[str, str]:
@@ -120,17 +144,17 @@ def _scene_files(split: str, df: pd.DataFrame) -> dict[str, str]:
     needed = ["episode_id", "t", "time_s", "vehicle_id", "x", "y", "label", "behavior"]
     missing = [c for c in needed if c not in df.columns]
     if missing:
-        raise ValueError(f"{split} table is missing columns {missing}; expected the saber-sim schema")
+        raise UserError(f"{split} table is missing columns {missing}; expected the saber-sim schema")
     if split in REQUIRED_SPLITS and df.empty:
-        raise ValueError(f"{split} table has no rows; MAAD folders need scenes in {list(REQUIRED_SPLITS)}")
+        raise UserError(f"{split} table has no rows; MAAD folders need scenes in {list(REQUIRED_SPLITS)}")
     label = df["label"].to_numpy()
     if not np.isin(label, (NORMAL, ABNORMAL, IGNORE)).all():
-        raise ValueError(f"{split} table has label codes {sorted(set(label.tolist()) - {0, 1, 2})}; expected 0, 1 or 2")
+        raise UserError(f"{split} table has label codes {sorted(set(label.tolist()) - {0, 1, 2})}; expected 0, 1 or 2")
     if not np.isfinite(df[["x", "y", "time_s"]].to_numpy(float)).all():
-        raise ValueError(f"{split} table has non-finite x, y or time_s values; MAAD files need finite numbers")
+        raise UserError(f"{split} table has non-finite x, y or time_s values; MAAD files need finite numbers")
     acting = df["behavior"].to_numpy() != "normal"
     if ((label != NORMAL) & ~acting).any():
-        raise ValueError(
+        raise UserError(
             f"{split} table has abnormal/ignore rows with behavior 'normal'; only acting vehicles carry labels 1 and 2"
         )
     minor = np.where(acting & (label != NORMAL), df["behavior"].map(lambda b: MAAD_CODES.get(b, MAAD_ELSE)), VOID)
@@ -185,20 +209,20 @@ def load_maad(
       and file-name order.
 
     A malformed folder (missing split folder, stray file, wrong column count, non-numeric or
-    non-integer values, unknown label codes, duplicate rows) is a one-line ValueError naming
+    non-integer values, unknown label codes, duplicate rows) is a one-line UserError naming
     the file and what is expected. Warns when most rows fall off ``geometry``'s paved road
     (a sign of a wrong ``geometry`` or ``transform``).
     """
     root = Path(folder)
     if not root.is_dir():
-        raise ValueError(f"{root}: not a folder; expected a MAAD folder with train/ and test/ (val/ optional)")
+        raise UserError(f"{root}: not a folder; expected a MAAD folder with train/ and test/ (val/ optional)")
     missing = [s for s in REQUIRED_SPLITS if not (root / s).is_dir()]
     if missing:
-        raise ValueError(
+        raise UserError(
             f"{root}: missing split folders {missing}; expected a MAAD folder with train/ and test/ (val/ optional)"
         )
-    if dt is not None and not dt > 0:
-        raise ValueError(f"dt must be > 0 [s], got {dt}")
+    if dt is not None and not (isinstance(dt, (int, float)) and 0 < dt < np.inf):
+        raise UserError(f"dt must be a finite number > 0 [s], got {dt!r}")
     splits = [s for s in SPLITS if (root / s).is_dir()]
     scenes = [(split, path, _read_scene(path)) for split in splits for path in _scene_paths(root / split)]
     numbers = [int(FILE_PATTERN.match(p.name).group(2)) for _, p, _ in scenes]
@@ -228,30 +252,34 @@ def _scene_paths(split_dir: Path) -> list[Path]:
     paths = sorted(p for p in split_dir.iterdir() if not p.name.startswith("."))
     for p in paths:
         if not (p.is_file() and FILE_PATTERN.match(p.name)):
-            raise ValueError(
+            raise UserError(
                 f"{p}: stray entry in a split folder; expected only normal_<n>.txt and abnormal_<n>.txt files"
             )
     if not paths:
-        raise ValueError(f"{split_dir}: no scene files; expected normal_<n>.txt / abnormal_<n>.txt")
+        raise UserError(f"{split_dir}: no scene files; expected normal_<n>.txt / abnormal_<n>.txt")
     return paths
 
 
 def _read_scene(path: Path) -> np.ndarray:
     """The (rows, 7) float array of one scene file, validated."""
-    lines = [line.split() for line in path.read_text().splitlines()]
+    try:
+        text = path.read_text()
+    except UnicodeDecodeError:
+        raise UserError(f"{path}: not a text file; expected tab-separated {', '.join(COLUMNS)}") from None
+    lines = [line.split() for line in text.splitlines()]
     numbered = [(k + 1, f) for k, f in enumerate(lines) if f]
     if numbered and _is_header(numbered[0][1]):
         numbered = numbered[1:]
     if not numbered:
-        raise ValueError(f"{path}: no data lines; expected tab-separated {', '.join(COLUMNS)}")
+        raise UserError(f"{path}: no data lines; expected tab-separated {', '.join(COLUMNS)}")
     values = []
     for k, fields in numbered:
         if len(fields) != len(COLUMNS):
-            raise ValueError(f"{path}:{k}: {len(fields)} columns; expected {len(COLUMNS)}: {', '.join(COLUMNS)}")
+            raise UserError(f"{path}:{k}: {len(fields)} columns; expected {len(COLUMNS)}: {', '.join(COLUMNS)}")
         try:
             values.append([float(v) for v in fields])
         except ValueError:
-            raise ValueError(
+            raise UserError(
                 f"{path}:{k}: non-numeric value in {fields}; expected numbers for {', '.join(COLUMNS)}"
             ) from None
     data = np.array(values)
@@ -267,7 +295,7 @@ def _check_scene(path: Path, data: np.ndarray, line_numbers: list[int]) -> None:
     """Finite values, integral ids and labels, known label codes, one row per agent and frame."""
 
     def fail(row: int, problem: str, expected: str) -> None:
-        raise ValueError(f"{path}:{line_numbers[row]}: {problem}; expected {expected}")
+        raise UserError(f"{path}:{line_numbers[row]}: {problem}; expected {expected}")
 
     bad = ~np.isfinite(data).all(axis=1)
     if bad.any():
@@ -307,15 +335,15 @@ def _timestep(scenes: list[tuple[Path, np.ndarray]]) -> float:
     steps = {path: _frame_steps(data) for path, data in scenes}
     pooled = np.concatenate(list(steps.values()))
     if not len(pooled):
-        raise ValueError("no scene has two frames to infer the timestep from; pass dt")
+        raise UserError("no scene has two frames to infer the timestep from; pass dt")
     dt = float(np.median(pooled))
     for path, s in steps.items():
         if len(s) and not (s > 0).all():
-            raise ValueError(
+            raise UserError(
                 f"{path}: timestamps do not increase with frame-id; expected increasing timestamps (or pass dt)"
             )
         if len(s) and abs(np.median(s) - dt) > TIMESTAMP_TOLERANCE * dt:
-            raise ValueError(
+            raise UserError(
                 f"{path}: timestep {np.median(s):g} s differs from the folder's {dt:g} s; "
                 "expected one recording rate (or pass dt)"
             )
@@ -364,7 +392,7 @@ def _behaviours(path: Path, df: pd.DataFrame) -> np.ndarray:
     names = {}
     for vid, found in codes.items():
         if len(found) > 1:
-            raise ValueError(
+            raise UserError(
                 f"{path}: agent {vid} has minor labels {found} on its abnormal/ignore rows; "
                 "expected one class per agent"
             )

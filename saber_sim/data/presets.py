@@ -13,11 +13,15 @@ share as in MAAD's test split (~85 %).
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field, replace
+import math
+import numbers
+from dataclasses import asdict, dataclass, field, fields, replace
 
+from envs.config import MIN_SPAWN_GAP, background_capacity, drivers, road_geometry
 from envs.road import RoadGeometry
-from policies.behaviour import MAAD_CODES
+from policies.behaviour import MAAD_CODES, get_behaviour
 from policies.driver import DriverDistribution
+from saber_sim.errors import UserError, user_errors
 
 MAAD_CLASSES: tuple[str, ...] = tuple(MAAD_CODES)
 
@@ -58,39 +62,64 @@ class Preset:
         return 1.0 / self.policy_frequency
 
     def validate(self) -> Preset:
+        """``self`` if every field is usable, else a one-line :class:`~saber_sim.errors.UserError` naming it."""
         counts = {
             k: getattr(self, k) for k in ("train_episodes", "val_episodes", "test_normal_episodes", "test_per_class")
         }
-        bad = [k for k, v in counts.items() if not isinstance(v, int) or v < 0]
+        bad = [k for k, v in counts.items() if not _integer(v) or v < 0]
         if bad:
-            raise ValueError(f"episode counts must be non-negative integers, got {bad} = {[counts[k] for k in bad]}")
-        lo, hi = self.intensity
+            raise UserError(f"episode counts must be non-negative integers, got {bad} = {[counts[k] for k in bad]}")
+        lo, hi = _pair("intensity", self.intensity)
         if not 0.0 <= lo <= hi <= 1.0:
-            raise ValueError(f"intensity range must satisfy 0 <= low <= high <= 1, got {self.intensity}")
-        if not 0 < self.episode_duration[0] <= self.episode_duration[1]:
-            raise ValueError(f"episode_duration must be a positive (low, high) range, got {self.episode_duration}")
-        if self.duration_scale <= 0 or (
-            self.behaviour_duration is not None and not 0 < self.behaviour_duration[0] <= self.behaviour_duration[1]
+            raise UserError(f"intensity range must satisfy 0 <= low <= high <= 1, got {self.intensity}")
+        if not 0 < _pair("episode_duration", self.episode_duration)[0] <= self.episode_duration[1]:
+            raise UserError(f"episode_duration must be a positive (low, high) range, got {self.episode_duration}")
+        scale_ok = _finite(self.duration_scale) and self.duration_scale > 0
+        if not scale_ok or (
+            self.behaviour_duration is not None
+            and not 0 < _pair("behaviour_duration", self.behaviour_duration)[0] <= self.behaviour_duration[1]
         ):
-            raise ValueError(
+            raise UserError(
                 f"behaviour durations must be positive, got {self.behaviour_duration} x {self.duration_scale}"
             )
-        if not 0 <= self.onset[0] <= self.onset[1] or self.onset[1] + self.tail[1] + 1.0 > self.episode_duration[1]:
-            raise ValueError(
-                f"onset range {self.onset} and tail {self.tail} must leave at least 1 s of anomaly "
-                f"within the longest episode ({self.episode_duration[1]} s)"
+        onset, tail = _pair("onset", self.onset), _pair("tail", self.tail)
+        if (
+            not 0 <= onset[0] <= onset[1]
+            or not 0 <= tail[0] <= tail[1]
+            or onset[1] + tail[1] + 1.0 > self.episode_duration[1]
+        ):
+            raise UserError(
+                f"onset range {self.onset} and tail {self.tail} must be (low, high) ranges >= 0 that leave at least "
+                f"1 s of anomaly within the longest episode ({self.episode_duration[1]} s)"
             )
-        if self.background_vehicles < 0:
-            raise ValueError(f"background_vehicles must be >= 0, got {self.background_vehicles}")
-        if self.simulation_frequency < self.policy_frequency or self.simulation_frequency % self.policy_frequency:
-            raise ValueError(
+        for key in ("simulation_frequency", "policy_frequency"):
+            if not _integer(getattr(self, key)) or getattr(self, key) < 1:
+                raise UserError(f"{key} must be an integer >= 1 [Hz], got {getattr(self, key)!r}")
+        if self.simulation_frequency % self.policy_frequency:
+            raise UserError(
                 "simulation_frequency must be a multiple of policy_frequency "
                 f"(got {self.simulation_frequency} and {self.policy_frequency})"
             )
-        from policies.behaviour import get_behaviour
-
-        for b in self.behaviours:
-            get_behaviour(b)
+        if not (_finite(self.block) and self.block > 0):
+            raise UserError(f"block must be a finite length > 0 [m], got {self.block!r}")
+        if not isinstance(self.road, RoadGeometry) or not isinstance(self.drivers, DriverDistribution):
+            raise UserError("road must be a RoadGeometry and drivers a DriverDistribution")
+        with user_errors():
+            road_geometry(asdict(self.road))
+        if not (_finite(self.background_range) and self.background_range > 0):
+            raise UserError(f"background_range must be a finite distance > 0 [m], got {self.background_range!r}")
+        most = background_capacity(self.road, self.background_range)
+        if not _integer(self.background_vehicles) or not 0 <= self.background_vehicles <= most:
+            raise UserError(
+                f"background_vehicles must be an integer from 0 to {most} (what fits {MIN_SPAWN_GAP:g} m apart in "
+                f"every lane of the first {min(self.background_range, self.road.length):g} m), "
+                f"got {self.background_vehicles!r}"
+            )
+        if not isinstance(self.behaviours, tuple) or len(set(self.behaviours)) != len(self.behaviours):
+            raise UserError(f"behaviours must be a tuple of distinct names, got {self.behaviours!r}")
+        with user_errors():
+            for b in self.behaviours:
+                get_behaviour(b)
         return self
 
     def to_dict(self) -> dict:
@@ -139,12 +168,51 @@ PRESETS: dict[str, Preset] = {
 LATEST = {p.name: p.id for p in sorted(PRESETS.values(), key=lambda p: p.version)}
 
 
+def _integer(x) -> bool:
+    return isinstance(x, numbers.Integral) and not isinstance(x, bool)
+
+
+def _finite(x) -> bool:
+    return isinstance(x, numbers.Real) and not isinstance(x, bool) and math.isfinite(x)
+
+
+def _pair(name: str, value) -> tuple[float, float]:
+    """``value`` as a (low, high) pair of finite numbers, else a UserError."""
+    if not isinstance(value, (tuple, list)) or len(value) != 2 or not all(map(_finite, value)):
+        raise UserError(f"{name} must be a (low, high) pair of finite numbers, got {value!r}")
+    return float(value[0]), float(value[1])
+
+
+def preset_from_config(config: dict) -> Preset:
+    """A validated :class:`Preset` from a dataset meta's ``"config"`` (JSON: lists for tuples, dicts for parts)."""
+    if not isinstance(config, dict):
+        raise UserError(f"a generation config must be a JSON object, got {type(config).__name__}")
+    unknown = sorted(set(config) - {f.name for f in fields(Preset)})
+    if unknown:
+        raise UserError(f"generation config has unknown fields {unknown}; it comes from another saber-sim version")
+    kw = {k: tuple(v) if isinstance(v, list) else v for k, v in config.items()}
+    with user_errors("generation config: "):
+        kw["road"] = road_geometry(config.get("road", {}))
+        kw["drivers"] = drivers(config.get("drivers", {}))
+        preset = Preset(**kw)
+    return preset.validate()
+
+
 def get_preset(name: str) -> Preset:
     """A preset by id (``maad-v2``) or name (``maad``, the latest version)."""
     key = LATEST.get(name, name)
     if key not in PRESETS:
-        raise ValueError(f"unknown preset {name!r}; choose from {sorted(PRESETS)} (or {sorted(LATEST)})")
+        raise UserError(f"unknown preset {name!r}; choose from {sorted(PRESETS)} (or {sorted(LATEST)})")
     return PRESETS[key]
+
+
+def customise_road(road: RoadGeometry, **changes) -> RoadGeometry | None:
+    """``road`` with the given (not None) fields changed, or None if nothing changes; a UserError if invalid."""
+    changes = {k: v for k, v in changes.items() if v is not None}
+    if not changes:
+        return None
+    with user_errors():
+        return RoadGeometry(**{**asdict(road), **changes})
 
 
 def customise(preset: Preset, **changes) -> Preset:

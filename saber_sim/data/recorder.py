@@ -9,6 +9,7 @@ import numpy as np
 import pandas as pd
 
 from envs.road import RoadGeometry
+from policies.behaviour import BehaviourError, describe, hook_errors
 from saber_sim.data.schema import ABNORMAL, IGNORE, NORMAL, conform
 from saber_sim.lanes import LaneGraph
 
@@ -158,9 +159,10 @@ class Recorder:
         b = getattr(v, "behaviour", None)
         if b is None:
             return NORMAL, "normal", 0.0
-        label = IGNORE if v.crashed else b.label(time_s)
-        if label not in (NORMAL, ABNORMAL, IGNORE):
-            raise ValueError(f"behaviour {b.name!r} returned label {label!r}; labels are 0, 1 or 2")
+        with hook_errors(b, "label"):
+            label = IGNORE if v.crashed else b.label(time_s)
+        if isinstance(label, bool) or label not in (NORMAL, ABNORMAL, IGNORE):
+            raise BehaviourError(describe(b), "label", f"returned {label!r}; expected 0 normal, 1 abnormal or 2 ignore")
         return label, b.name, b.intensity
 
     def table(self) -> pd.DataFrame:

@@ -6,11 +6,32 @@ on screen. Headings are measured from +x towards +y [rad], wrapped to (-pi, pi].
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pandas as pd
 
-#: Per-row label codes (MAAD's major label).
-NORMAL, ABNORMAL, IGNORE = 0, 1, 2
+from policies.behaviour import ABNORMAL, IGNORE, NORMAL  # per-row label codes (MAAD's major label)
+from saber_sim.errors import UserError
+
+__all__ = [
+    "ABNORMAL",
+    "IGNORE",
+    "NORMAL",
+    "COLUMNS",
+    "SPLITS",
+    "DATASET_FORMAT",
+    "LIMITS",
+    "value_limits",
+    "check_values",
+    "conform",
+    "empty_table",
+]
+
+#: a dataset's splits, in file order
+SPLITS = ("train", "val", "test")
+#: ``meta.json["format"]`` of a dataset folder
+DATASET_FORMAT = "saber-sim-dataset-v1"
 
 #: Column name -> numpy dtype, in file order.
 COLUMNS: dict[str, str] = {
@@ -56,6 +77,56 @@ LANE_NODE_COLUMNS = (
 )
 
 
+#: [m] how far beyond the paved road (across it) and beyond its ends (lane nodes) a coordinate
+#: may lie: 10 km, more than a vehicle covers in any episode at SPEED_LIMIT (2.5 km in 25 s)
+POSITION_MARGIN = 1.0e4
+#: [m/s] bound on |speed| and |velocity|: 100 m/s (360 km/h), three times the road's speed
+#: limit; position differences over one step stay below it unless a vehicle jumps
+SPEED_LIMIT = 100.0
+#: Column -> closed range of its values in a generated dataset, for the columns not tied to
+#: the road (:func:`value_limits` adds those). Every float column must also be finite.
+LIMITS: dict[str, tuple[float, float]] = {
+    "episode_id": (0, math.inf),
+    "t": (0, math.inf),
+    "time_s": (0.0, math.inf),
+    "vehicle_id": (0, math.inf),
+    "vx": (-SPEED_LIMIT, SPEED_LIMIT),
+    "vy": (-SPEED_LIMIT, SPEED_LIMIT),
+    "heading": (-math.pi, math.pi),
+    "speed": (-SPEED_LIMIT, SPEED_LIMIT),
+    "lane_id": (0, math.inf),
+    "label": (NORMAL, IGNORE),
+    "intensity": (0.0, 1.0),
+}
+
+
+def value_limits(length: float, half_width: float) -> dict[str, tuple[float, float]]:
+    """:data:`LIMITS` plus the coordinates on a road ``length`` [m] long, paved ``half_width`` [m] each side.
+
+    Vehicles are recorded only while ``0 <= x <= length``; lane nodes and ``y`` may lie up to
+    :data:`POSITION_MARGIN` beyond the road.
+    """
+    across = (-half_width - POSITION_MARGIN, half_width + POSITION_MARGIN)
+    along = (-POSITION_MARGIN, length + POSITION_MARGIN)
+    nodes = {f"{side}_{axis}": along if axis == "x" else across for side in ("front", "left", "right") for axis in "xy"}
+    return {**LIMITS, "x": (0.0, length), "y": across, **nodes}
+
+
+def check_values(df: pd.DataFrame, limits: dict[str, tuple[float, float]], where: str) -> None:
+    """A :class:`UserError` naming the first column with a non-finite or out-of-range value."""
+    for column, (lo, hi) in limits.items():
+        values = df[column].to_numpy()
+        bad = ~np.isfinite(values) if values.dtype.kind == "f" else np.zeros(len(values), bool)
+        bad |= (values < lo) | (values > hi)
+        if bad.any():
+            row = int(np.argmax(bad))
+            raise UserError(
+                f"{where}: column {column!r} has {int(bad.sum())} value(s) that are non-finite or outside "
+                f"[{lo:g}, {hi:g}] (first: {values[row]!r}, row {row}); the file is corrupt or was edited: "
+                "regenerate the dataset"
+            )
+
+
 def empty_table() -> pd.DataFrame:
     """A table with the dataset's columns and no rows."""
     return pd.DataFrame({c: pd.Series(dtype=d if d != "str" else object) for c, d in COLUMNS.items()})
@@ -64,11 +135,11 @@ def empty_table() -> pd.DataFrame:
 def conform(df: pd.DataFrame) -> pd.DataFrame:
     """Return `df` with exactly the schema's columns, in order and with the schema's dtypes.
 
-    Extra columns are kept after the schema's; a missing column is a ValueError naming it.
+    Extra columns are kept after the schema's; a missing column is a :class:`UserError` naming it.
     """
     missing = [c for c in COLUMNS if c not in df.columns]
     if missing:
-        raise ValueError(f"table is missing columns {missing}; expected the saber-sim schema {list(COLUMNS)}")
+        raise UserError(f"table is missing columns {missing}; expected the saber-sim schema {list(COLUMNS)}")
     out = {}
     for c, d in COLUMNS.items():
         out[c] = df[c].astype(object if d == "str" else np.dtype(d)) if d != "str" else df[c].astype(str)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import importlib
 
+from saber_sim.errors import UserError
 from saber_sim.models.base import Detector, load_checkpoint
 from saber_sim.models.cvm import CVM
 
@@ -29,7 +30,7 @@ def detector_class(name: str) -> type[Detector]:
     if name in _LAZY:
         module, cls = _LAZY[name].split(":")
         return getattr(importlib.import_module(module), cls)
-    raise ValueError(f"unknown model {name!r}; choose from {sorted(available())}")
+    raise UserError(f"unknown model {name!r}; choose from {sorted(available())}")
 
 
 def available() -> list[str]:
@@ -42,8 +43,22 @@ def load_detector(path) -> Detector:
 
 
 def detector_from_checkpoint(ckpt: dict) -> Detector:
-    """Rebuild a detector from a loaded checkpoint dict (see :func:`load_checkpoint`)."""
-    det = detector_class(ckpt["model"]).from_config(ckpt["config"])
-    det.load_state(ckpt["state"])
+    """Rebuild a detector from a loaded checkpoint dict (see :func:`load_checkpoint`).
+
+    A config or state that does not rebuild the named model (a damaged file, or one from
+    another saber-sim version) is a one-line :class:`UserError`.
+    """
+    cls = detector_class(ckpt["model"])
+    try:
+        det = cls.from_config(ckpt["config"])
+        det.load_state(ckpt["state"])
+    except UserError:
+        raise
+    except (KeyError, TypeError, ValueError, RuntimeError) as err:
+        first = str(err).strip().splitlines()[0][:160] if str(err).strip() else ""
+        raise UserError(
+            f"checkpoint of a {ckpt['model']!r} does not rebuild it ({type(err).__name__}: {first}); "
+            "it is damaged or from another saber-sim version: train it again"
+        ) from None
     det.threshold_ = ckpt["threshold"]
     return det

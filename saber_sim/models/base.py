@@ -14,6 +14,7 @@ simulator. Scores are per vehicle per step; higher means more abnormal.
 
 from __future__ import annotations
 
+import math
 import os
 from abc import ABC, abstractmethod
 from pathlib import Path
@@ -22,6 +23,7 @@ from typing import Any, ClassVar
 import numpy as np
 
 from saber_sim.atomic import write_atomic
+from saber_sim.errors import InputMissingError, UserError
 from saber_sim.features import (
     NEIGHBOUR_RADIUS,
     WINDOW,
@@ -66,11 +68,14 @@ class Detector(ABC):
         """Set ``threshold_`` to the (1 - rate) quantile of frame scores on normal frames."""
         rate = self.false_alarm_rate if false_alarm_rate is None else false_alarm_rate
         if not 0.0 < rate < 1.0:
-            raise ValueError(f"false_alarm_rate must be in (0, 1), got {rate}")
+            raise UserError(f"false_alarm_rate must be in (0, 1), got {rate}")
         s = self.decision_function(normal)
         s = s[np.isfinite(s)]
         if len(s) == 0:
-            raise ValueError("no scorable frames to set a threshold: episodes shorter than the window?")
+            raise UserError(
+                f"{self.name}: no scorable frames to set a threshold (the normal frames given have no episode of "
+                f"{self.window} steps); give a validation split with longer or more episodes"
+            )
         self.threshold_ = float(np.quantile(s, 1.0 - rate))
         return self.threshold_
 
@@ -150,18 +155,33 @@ def save_checkpoint(ckpt: dict[str, Any], path: str | os.PathLike) -> None:
 
 
 def load_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
-    """Load a checkpoint safely (``weights_only=True``); a clear error for anything else."""
-    import pickle
+    """Load a checkpoint safely (``weights_only=True``); a one-line :class:`UserError` for any other file.
 
+    The file must unpickle under ``weights_only`` and hold this format's fields: ``model`` (a
+    name), ``config`` and ``state`` (dicts), ``threshold`` (a finite number or None).
+    """
     import torch
 
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"no checkpoint at {path}")
+        raise InputMissingError(f"no checkpoint at {path}" + ("" if not path.is_dir() else " (a folder)"))
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except (pickle.UnpicklingError, RuntimeError, EOFError, ValueError) as err:
-        raise ValueError(f"{path} is not a saber-sim checkpoint ({type(err).__name__}: {err})") from None
+    except Exception as err:  # torch.load raises many types for files that are not checkpoints
+        first = str(err).strip().splitlines()[0][:120] if str(err).strip() else "empty or truncated"
+        raise UserError(f"{path} is not a saber-sim checkpoint ({type(err).__name__}: {first})") from None
     if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
-        raise ValueError(f"{path} is not a saber-sim checkpoint (expected format {CHECKPOINT_FORMAT!r})")
+        raise UserError(f"{path} is not a saber-sim checkpoint (expected format {CHECKPOINT_FORMAT!r})")
+    threshold = ckpt.get("threshold")
+    fields_ok = (
+        isinstance(ckpt.get("model"), str)
+        and isinstance(ckpt.get("config"), dict)
+        and isinstance(ckpt.get("state"), dict)
+        and (threshold is None or (isinstance(threshold, (int, float)) and math.isfinite(threshold)))
+    )
+    if not fields_ok:
+        raise UserError(
+            f"{path} is an incomplete or damaged saber-sim checkpoint (needs model, config, state and a finite "
+            "threshold); train it again"
+        )
     return ckpt

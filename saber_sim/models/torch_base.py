@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import copy
 import math
+import numbers
 import warnings
 from collections.abc import Callable, Iterable
 from dataclasses import asdict, dataclass, fields
@@ -47,6 +48,7 @@ import torch
 from torch import Tensor, nn
 from tqdm import tqdm
 
+from saber_sim.errors import UserError
 from saber_sim.features import NEIGHBOUR_RADIUS, WINDOW, FrameTensors, WindowBatch, gather, window_starts
 from saber_sim.models.base import Detector
 
@@ -86,16 +88,29 @@ class TrainConfig:
     progress: bool = True  #: tqdm bar over epochs
 
     def __post_init__(self) -> None:
+        counts = {"epochs": 1, "batch_size": 1, "eval_batch_size": 1, "seed": 0}
+        for key, least in counts.items():
+            value = getattr(self, key)
+            if not _integer(value) or value < least or (key == "seed" and value >= 2**63):
+                limit = " and < 2**63" if key == "seed" else ""
+                raise UserError(f"{key} must be an integer >= {least}{limit}, got {value!r}")
+        for key in ("patience", "lr_step", "num_threads"):
+            value = getattr(self, key)
+            if value is not None and (not _integer(value) or value < 1):
+                raise UserError(f"{key} must be None or an integer >= 1, got {value!r}")
+        for key, positive in (("lr", True), ("weight_decay", False), ("momentum", False)):
+            value = getattr(self, key)
+            if not _finite(value) or value < 0 or (positive and value == 0):
+                raise UserError(f"{key} must be a finite number {'>' if positive else '>='} 0, got {value!r}")
         if self.optimizer not in OPTIMIZERS:
-            raise ValueError(f"optimizer must be one of {OPTIMIZERS}, got {self.optimizer!r}")
-        if self.momentum < 0 or (self.momentum and self.optimizer != "sgd"):
-            raise ValueError(
+            raise UserError(f"optimizer must be one of {OPTIMIZERS}, got {self.optimizer!r}")
+        if self.momentum and self.optimizer != "sgd":
+            raise UserError(
                 f"momentum must be >= 0 and is for optimizer='sgd' only, got {self.momentum} with {self.optimizer!r}"
             )
-        if self.lr_step is not None and self.lr_step < 1:
-            raise ValueError(f"lr_step must be >= 1 epoch or None, got {self.lr_step}")
-        if not 0.0 < self.lr_gamma <= 1.0:
-            raise ValueError(f"lr_gamma must be in (0, 1], got {self.lr_gamma}")
+        if not (_finite(self.lr_gamma) and 0.0 < self.lr_gamma <= 1.0):
+            raise UserError(f"lr_gamma must be in (0, 1], got {self.lr_gamma}")
+        torch_device(self.device)
 
     def make_optimizer(self, params: Iterable[nn.Parameter]) -> torch.optim.Optimizer:
         """The configured optimiser over ``params``."""
@@ -108,6 +123,30 @@ class TrainConfig:
         if self.lr_step is None:
             return None
         return torch.optim.lr_scheduler.StepLR(optimizer, step_size=self.lr_step, gamma=self.lr_gamma)
+
+
+def torch_device(name: str) -> torch.device:
+    """``torch.device(name)`` if this machine has it; a one-line UserError naming the choices otherwise."""
+    try:
+        device = torch.device(name)
+    except (RuntimeError, TypeError):
+        raise UserError(f"device {name!r} is not a torch device; use cpu, cuda or cuda:N") from None
+    if device.type == "cuda":
+        if not torch.cuda.is_available():
+            raise UserError(f"device {name!r}: CUDA is not available on this machine; use --device cpu")
+        if device.index is not None and device.index >= torch.cuda.device_count():
+            raise UserError(f"device {name!r}: this machine has {torch.cuda.device_count()} CUDA device(s)")
+    elif device.type != "cpu":
+        raise UserError(f"device {name!r} is not supported; use cpu, cuda or cuda:N")
+    return device
+
+
+def _integer(x) -> bool:
+    return isinstance(x, numbers.Integral) and not isinstance(x, bool)
+
+
+def _finite(x) -> bool:
+    return isinstance(x, numbers.Real) and not isinstance(x, bool) and math.isfinite(x)
 
 
 @dataclass
@@ -162,7 +201,7 @@ class TorchDetector(Detector):
         )
         if self.train_config.num_threads:
             torch.set_num_threads(self.train_config.num_threads)
-        self.device = torch.device(self.train_config.device)
+        self.device = torch_device(self.train_config.device)
         # initial weights depend on the seed only, without disturbing the caller's global RNG
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(self.train_config.seed)
@@ -199,13 +238,17 @@ class TorchDetector(Detector):
         """Train, keeping the weights of the lowest validation loss (train loss without ``val``).
 
         ``resume`` is a :meth:`training_state` dict; ``on_epoch_end`` runs after every epoch. A
-        non-finite training loss (a diverging optimiser) ends training like early stopping, with
-        a warning and a last ``history`` entry ``[nan, None]``.
+        non-finite training or validation loss (a diverging optimiser) ends training like early
+        stopping, with a warning and a last ``history`` entry ``[nan, None]`` (or ``[loss, nan]``);
+        in the first epoch, before any epoch has finished, it is a :class:`UserError` instead.
         """
         cfg = self.train_config
         starts = window_starts(train, self.window)
         if len(starts) == 0:
-            raise ValueError(f"{self.name}: no training windows of {self.window} steps")
+            raise UserError(
+                f"{self.name}: no training windows of {self.window} steps: the train split is empty or its "
+                "episodes are shorter; generate a dataset with more or longer train episodes"
+            )
         opt = cfg.make_optimizer(self.module.parameters())
         shuffle = torch.Generator().manual_seed(cfg.seed)
         torch.manual_seed(cfg.seed)  # sampling noise in the loss (reparameterisation, dropout)
@@ -221,18 +264,14 @@ class TorchDetector(Detector):
         )
         for epoch in bar:
             train_loss = self._train_epoch(train, starts, opt, shuffle)
-            if not math.isfinite(train_loss):
-                self.history.append([train_loss, None])
-                warnings.warn(
-                    f"{self.name}: non-finite training loss in epoch {epoch + 1}; training stops there "
-                    f"and keeps the weights of the best epoch so far",
-                    RuntimeWarning,
-                    stacklevel=2,
-                )
+            val_loss = None
+            if math.isfinite(train_loss):
+                if prog.scheduler is not None:
+                    prog.scheduler.step()
+                val_loss = self.validation_loss(val) if val is not None else None
+            if not math.isfinite(train_loss) or (val_loss is not None and not math.isfinite(val_loss)):
+                self._diverged(prog, epoch, train_loss, val_loss)
                 break
-            if prog.scheduler is not None:
-                prog.scheduler.step()
-            val_loss = self.validation_loss(val) if val is not None else None
             monitored = train_loss if val_loss is None else val_loss
             if monitored < prog.best_loss:
                 prog.best_loss, prog.best_state, prog.bad_epochs = monitored, self._weights(), 0
@@ -247,6 +286,22 @@ class TorchDetector(Detector):
                 break
         bar.close()
         self.module.load_state_dict(prog.best_state)
+
+    def _diverged(self, prog: _Progress, epoch: int, train_loss: float, val_loss: float | None) -> None:
+        """A non-finite loss: an error before any finished epoch, else a stop that keeps the best weights."""
+        which = "training" if not math.isfinite(train_loss) else "validation"
+        if prog.epoch == 0:
+            raise UserError(
+                f"{self.name}: non-finite {which} loss in the first epoch, so nothing was trained; check the "
+                f"dataset for extreme values or lower the learning rate (lr={self.train_config.lr:g})"
+            )
+        self.history.append([train_loss, val_loss])
+        warnings.warn(
+            f"{self.name}: non-finite {which} loss in epoch {epoch + 1}; training stops there "
+            f"and keeps the weights of the best epoch so far",
+            RuntimeWarning,
+            stacklevel=3,
+        )
 
     def _patience_spent(self, prog: _Progress) -> bool:
         return self.train_config.patience is not None and prog.bad_epochs >= self.train_config.patience
@@ -286,7 +341,10 @@ class TorchDetector(Detector):
         """Mean :meth:`loss` over all windows of ``frames``, eval mode (weighted by windows per batch)."""
         starts = window_starts(frames, self.window)
         if len(starts) == 0:
-            raise ValueError(f"{self.name}: no validation windows of {self.window} steps")
+            raise UserError(
+                f"{self.name}: no validation windows of {self.window} steps: the val split is empty or its "
+                "episodes are shorter; generate a dataset with --val-episodes > 0"
+            )
         self.module.eval()
         total = 0.0
         with torch.no_grad():
