@@ -16,7 +16,7 @@ from saber_sim.alarms import MIN_EVENTS, AlarmRule
 from saber_sim.atomic import atomic_dir, write_text
 from saber_sim.closed_loop import EGOS, FORMAT, Setup, count_alarms, detections, hours_of
 from saber_sim.errors import OutputExistsError, UserError
-from saber_sim.evaluation import plain
+from saber_sim.jsonable import plain
 
 DANGER_COLLISIONS = 0.25  #: a class is dangerous when the passive ego collides in at least this share
 DANGER_TTC = (1.0, 0.5)  #: or its min TTC is below 1 s [s] in at least half the drives

@@ -26,7 +26,6 @@ from saber_sim.data.io import dataset_geometry, read_dataset, read_meta
 from saber_sim.errors import InputMissingError, UserError
 from saber_sim.features import FrameTensors, frame_tensors, gather, window_starts
 from saber_sim.jsonable import json_format, write_json
-from saber_sim.jsonable import plain as plain  # re-exported: reports built here and in closed_loop use it
 from saber_sim.metrics import (
     INTENSITY_BINS,
     frame_table,
