@@ -88,13 +88,14 @@ def main() -> None:
             "--data",
             args.data,
             "--models",
-            args.models,
+            *args.models.split(","),
             "--seeds",
             str(args.seeds),
             "--epochs",
             str(args.epochs),
             "--out",
             args.out,
+            "--overwrite",  # an earlier report there is replaced; its runs/ are kept and reused
             "--no-progress",
         ]
     )

@@ -70,12 +70,13 @@ def drivers(drivers) -> DriverDistribution:
 
 def check_scene(scene) -> None:
     """The ``scene`` dict: its keys, a known layout and behaviour, intensity, onset, duration and ego placement."""
-    keys = sorted(scene) if isinstance(scene, dict) else []
-    if not isinstance(scene, dict) or set(SCENE_KEYS) - set(keys) or set(keys) - {*SCENE_KEYS, *OPTIONAL_SCENE_KEYS}:
-        got = keys if isinstance(scene, dict) else repr(scene)
+    if not isinstance(scene, dict):
+        raise ValueError(f"config 'scene' must be a dict, got {scene!r}")
+    missing, unknown = set(SCENE_KEYS) - set(scene), set(scene) - {*SCENE_KEYS, *OPTIONAL_SCENE_KEYS}
+    if missing or unknown:
         raise ValueError(
-            f"config 'scene' must be a dict with the keys {list(SCENE_KEYS)} (optionally {list(OPTIONAL_SCENE_KEYS)}), "
-            f"got {got}"
+            f"config 'scene' has unknown keys {sorted(unknown)} and misses {sorted(missing)}; its keys are "
+            f"{list(SCENE_KEYS)}, optionally {list(OPTIONAL_SCENE_KEYS)}"
         )
     layout, behaviour = scene["layout"], scene["behaviour"]
     if layout is not None and layout not in LAYOUTS:

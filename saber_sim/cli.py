@@ -22,7 +22,7 @@ from pathlib import Path
 
 from saber_sim import __version__
 from saber_sim.atomic import ENVIRONMENT_ERRNOS
-from saber_sim.errors import UserError
+from saber_sim.errors import OutputExistsError, UserError
 
 PLUGIN_WARNING = (
     "A plug-in is Python code: loading it runs it with your rights, like any import. Load only plug-ins you trust."
@@ -385,7 +385,7 @@ def cmd_closed_loop(args) -> int:
     detector, preset = detector_and_preset(args.checkpoint, args.model, args.preset)
     behaviours = [b.strip() for b in args.behaviours.split(",") if b.strip()] if args.behaviours else preset.behaviours
     if args.out and Path(args.out).exists() and not args.overwrite:
-        raise FileExistsError(f"output {args.out} exists; pass --overwrite to replace it or choose another --out")
+        raise OutputExistsError(f"output {args.out} exists; pass --overwrite to replace it or choose another --out")
     report = closed_loop_eval(
         detector,
         preset,

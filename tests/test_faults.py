@@ -575,7 +575,7 @@ def test_a_tampered_meta_json_is_one_line(tiny_dataset, tmp_path, capsys, edit, 
         ({"scene": {"layout": "spiral"}}, "unknown layout 'spiral'"),
         ({"scene": {"behaviour": "tailgating", "layout": "following", "intensity": float("nan")}}, "intensity"),
         ({"scene": {"behaviour": "tailgating", "layout": "following", "onset": -1}}, "onset"),
-        ({"scene": {"layuot": "following"}}, "exactly the keys"),
+        ({"scene": {"layuot": "following"}}, r"'scene' has unknown keys \['layuot'\] and misses \[\]"),
         ({"duration": float("nan")}, "'duration' must be > 0"),
         ({"policy_frequency": 0}, "'policy_frequency' must be an integer >= 1"),
         ({"simulation_frequency": 7}, "must be a multiple of 'policy_frequency'"),
@@ -595,5 +595,5 @@ def test_the_env_config_is_checked_at_reset(change, message):
 
     base = envs.DividedHighwayEnv.default_config()
     config = {k: {**base[k], **v} if isinstance(v, dict) else v for k, v in change.items()}
-    with pytest.raises(ValueError, match=message.replace("(", r"\(")):  # highway-env resets on construction
+    with pytest.raises(ValueError, match=message):  # highway-env resets on construction
         gym.make(envs.ENV_ID, config=config).reset(seed=0)
