@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from saber_sim.atomic import check_output_file
-from saber_sim.data.io import read_dataset, read_meta
+from saber_sim.data.io import is_dataset, read_dataset, read_meta
 from saber_sim.data.presets import Preset
 from saber_sim.errors import InputMissingError, OutputExistsError, UserError
 from saber_sim.features import FrameTensors, frame_tensors
@@ -89,6 +89,8 @@ def train_run(
     else:
         if Path(out).exists() and not Path(out).is_dir():
             raise UserError(f"{out} is a file; --out must name a run folder")
+        if is_dataset(out):
+            raise UserError(f"{out} is a dataset folder; give the run a folder of its own (--out)")
         if path.exists():
             raise OutputExistsError(f"{path} exists; pass --resume to continue it or choose another --out")
         previous = None

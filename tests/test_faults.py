@@ -471,6 +471,7 @@ def test_a_file_where_a_folder_should_be_is_one_line(tiny_dataset, cvm_run, tmp_
         (["generate", "--preset", "tiny", "--out", str(blocker)], "is a file; --out must name a folder"),
         (["generate", "--preset", "tiny", "--out", str(blocker / "ds")], "is a file, not a folder"),
         (["train", "--model", "cvm", "--data", str(tiny_dataset), "--out", str(blocker)], "is a file"),
+        (["train", "--model", "cvm", "--data", str(tiny_dataset), "--out", str(tiny_dataset)], "is a dataset folder"),
         (["evaluate", "--data", str(tiny_dataset), "--runs", str(cvm_run), "--out", str(blocker)], "is a file"),
         (["render", "--data", str(tiny_dataset), "--out", str(blocker / "x.png")], "is a file, not a folder"),
         (["render", "--data", str(blocker), "--out", str(tmp_path / "x.png")], "is not a saber-sim dataset"),

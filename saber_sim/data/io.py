@@ -20,6 +20,7 @@ import pandas as pd
 from envs.road import RoadGeometry
 from saber_sim.data.schema import DATASET_FORMAT, SPLITS, check_values, conform, value_limits
 from saber_sim.errors import InputMissingError, UserError, user_errors
+from saber_sim.jsonable import json_format
 
 __all__ = ["SPLITS", "DATASET_FORMAT", "read_meta", "read_dataset", "is_dataset", "dataset_geometry", "dataset_dt"]
 
@@ -41,10 +42,7 @@ REGENERATE = "regenerate it with `saber-sim generate`"
 
 def is_dataset(folder: str | Path) -> bool:
     """Whether ``folder`` holds a saber-sim dataset's ``meta.json`` (by its format string; contents unchecked)."""
-    try:
-        return json.loads((Path(folder) / "meta.json").read_text()).get("format") == DATASET_FORMAT
-    except (OSError, ValueError, AttributeError):
-        return False
+    return json_format(Path(folder) / "meta.json") == DATASET_FORMAT
 
 
 def read_meta(folder: str | Path) -> dict:

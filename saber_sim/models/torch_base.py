@@ -195,6 +195,9 @@ class TorchDetector(Detector):
         self.config = self.Config() if config is None else config
         if not isinstance(self.config, self.Config):
             raise TypeError(f"{type(self).__name__} needs a {self.Config.__name__}, got {type(self.config).__name__}")
+        window, radius = self.config.window, self.config.radius
+        if not (_integer(window) and window >= 2 and _finite(radius) and radius > 0):
+            raise UserError(f"window must be an integer >= 2 [steps], radius a number > 0 [m]; got {window}, {radius}")
         self.train_config = train if isinstance(train, TrainConfig) else self.default_train_config(**(train or {}))
         super().__init__(
             window=self.config.window, radius=self.config.radius, batch_size=self.train_config.eval_batch_size
