@@ -1,7 +1,7 @@
 """Validation of the ``saber/DividedHighway-v0`` config: every number and name, checked at reset.
 
-:func:`check_config` raises a one-line ``ValueError`` naming the key, what it got and what it
-accepts, before any vehicle is placed; the units are those of
+:func:`check_config` raises a one-line :class:`ConfigError` (a ``ValueError``) naming the key,
+what it got and what it accepts, before any vehicle is placed; the units are those of
 :meth:`envs.divided_highway.DividedHighwayEnv.default_config`.
 """
 
@@ -14,6 +14,11 @@ from envs.layouts import LAYOUTS
 from envs.road import RoadGeometry
 from policies.behaviour import EgoPlacement, get_behaviour
 from policies.driver import DriverDistribution
+
+
+class ConfigError(ValueError):
+    """An env config entry that cannot be used (the config's author's mistake, not a bug)."""
+
 
 SCENE_KEYS = ("layout", "behaviour", "intensity", "onset", "behaviour_duration")
 OPTIONAL_SCENE_KEYS = ("ego_placement", "wait_ready")
@@ -29,7 +34,7 @@ def check_config(config: dict) -> None:
         _check(key, config[key], _integer(config[key]) and config[key] >= 1, "an integer >= 1 [Hz]")
     sim, policy = config["simulation_frequency"], config["policy_frequency"]
     if sim % policy:
-        raise ValueError(
+        raise ConfigError(
             f"config 'simulation_frequency' ({sim} Hz) must be a multiple of 'policy_frequency' ({policy})"
         )
     _check("duration", config["duration"], _real(config["duration"]) and 0 < config["duration"] < math.inf, "> 0 [s]")
@@ -48,43 +53,47 @@ def check_config(config: dict) -> None:
 def road_geometry(road) -> RoadGeometry:
     """The config's ``road`` dict as a :class:`RoadGeometry` that the layouts can use."""
     if not isinstance(road, dict):
-        raise ValueError(f"config 'road' must be a dict of RoadGeometry fields, got {road!r}")
+        raise ConfigError(f"config 'road' must be a dict of RoadGeometry fields, got {road!r}")
     try:
         geometry = RoadGeometry(**_tuples(road))
-    except TypeError as err:  # unknown or missing fields
-        raise ValueError(f"config 'road': {err}") from None
+    except (TypeError, ValueError) as err:  # unknown fields, or values out of range
+        raise ConfigError(f"config 'road': {err}") from None
     if geometry.lanes_per_direction < MIN_LANES:
-        raise ValueError(f"config 'road': lanes_per_direction must be >= {MIN_LANES} for the scene layouts")
+        raise ConfigError(f"config 'road': lanes_per_direction must be >= {MIN_LANES} for the scene layouts")
     return geometry
 
 
 def drivers(drivers) -> DriverDistribution:
     """The config's ``drivers`` dict as a :class:`DriverDistribution`."""
     if not isinstance(drivers, dict):
-        raise ValueError(f"config 'drivers' must be a dict of DriverDistribution fields, got {drivers!r}")
+        raise ConfigError(f"config 'drivers' must be a dict of DriverDistribution fields, got {drivers!r}")
     try:
         return DriverDistribution(**_tuples(drivers))
-    except TypeError as err:
-        raise ValueError(f"config 'drivers': {err}") from None
+    except (TypeError, ValueError) as err:
+        raise ConfigError(f"config 'drivers': {err}") from None
 
 
 def check_scene(scene) -> None:
     """The ``scene`` dict: its keys, a known layout and behaviour, intensity, onset, duration and ego placement."""
     if not isinstance(scene, dict):
-        raise ValueError(f"config 'scene' must be a dict, got {scene!r}")
+        raise ConfigError(f"config 'scene' must be a dict, got {scene!r}")
     missing, unknown = set(SCENE_KEYS) - set(scene), set(scene) - {*SCENE_KEYS, *OPTIONAL_SCENE_KEYS}
     if missing or unknown:
-        raise ValueError(
-            f"config 'scene' has unknown keys {sorted(unknown)} and misses {sorted(missing)}; its keys are "
-            f"{list(SCENE_KEYS)}, optionally {list(OPTIONAL_SCENE_KEYS)}"
+        problems = [f"unknown keys {sorted(unknown)}"] * bool(unknown) + [f"no {sorted(missing)}"] * bool(missing)
+        raise ConfigError(
+            f"config 'scene' has {' and '.join(problems)}; its keys are {list(SCENE_KEYS)}, "
+            f"optionally {list(OPTIONAL_SCENE_KEYS)}"
         )
     layout, behaviour = scene["layout"], scene["behaviour"]
     if layout is not None and layout not in LAYOUTS:
-        raise ValueError(f"config scene: unknown layout {layout!r}; choose from {sorted(LAYOUTS)} or None")
+        raise ConfigError(f"config scene: unknown layout {layout!r}; choose from {sorted(LAYOUTS)} or None")
     if behaviour is not None:
-        cls = get_behaviour(behaviour)
+        try:
+            cls = get_behaviour(behaviour)
+        except ValueError as err:
+            raise ConfigError(f"config scene: {err}") from None
         if layout is not None and layout not in cls.layouts:
-            raise ValueError(f"behaviour {cls.name!r} does not act in layout {layout!r}; use one of {cls.layouts}")
+            raise ConfigError(f"behaviour {cls.name!r} does not act in layout {layout!r}; use one of {cls.layouts}")
     value = scene["intensity"]
     _check("scene intensity", value, _real(value) and 0 <= value <= 1, "a number in [0, 1]")
     value = scene["onset"]
@@ -99,9 +108,9 @@ def check_scene(scene) -> None:
         try:
             EgoPlacement.from_dict(placement)
         except (KeyError, TypeError) as err:
-            raise ValueError(f"config scene 'ego_placement' is not an EgoPlacement dict ({err!r})") from None
+            raise ConfigError(f"config scene 'ego_placement' is not an EgoPlacement dict ({err!r})") from None
     elif placement is not None and not isinstance(placement, EgoPlacement):
-        raise ValueError(f"config scene 'ego_placement' must be None, an EgoPlacement or its dict, got {placement!r}")
+        raise ConfigError(f"config scene 'ego_placement' must be None, an EgoPlacement or its dict, got {placement!r}")
 
 
 def background_capacity(road: RoadGeometry, background_range: float) -> int:
@@ -112,7 +121,7 @@ def background_capacity(road: RoadGeometry, background_range: float) -> int:
 
 def _check(key: str, value, ok: bool, expected: str) -> None:
     if not ok:
-        raise ValueError(f"config {key!r} must be {expected}, got {value!r}")
+        raise ConfigError(f"config {key!r} must be {expected}, got {value!r}")
 
 
 def _real(x) -> bool:

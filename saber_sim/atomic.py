@@ -208,10 +208,12 @@ def replace_entries(new: Path, out: Path, keep: tuple[str, ...] = (), last: str 
     if last is not None:
         (out / last).unlink(missing_ok=True)
     old = Path(tempfile.mkdtemp(dir=out.parent, prefix=_prefix(out, TMP)))
-    for entry in out.iterdir():
-        if entry.name not in keep:
-            os.replace(entry, old / entry.name)
-    for entry in sorted(new.iterdir(), key=lambda p: p.name == last):
-        if entry.name not in keep:
-            os.replace(entry, out / entry.name)
-    shutil.rmtree(old, ignore_errors=True)
+    try:
+        for entry in out.iterdir():
+            if entry.name not in keep:
+                os.replace(entry, old / entry.name)
+        for entry in sorted(new.iterdir(), key=lambda p: p.name == last):
+            if entry.name not in keep:
+                os.replace(entry, out / entry.name)
+    finally:
+        shutil.rmtree(old, ignore_errors=True)

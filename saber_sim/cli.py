@@ -422,12 +422,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from envs.config import ConfigError
     from policies.behaviour import BehaviourError, UnknownBehaviourError
 
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except (UserError, UnknownBehaviourError, BehaviourError) as err:  # a plug-in's fault is the user's to fix
+    except (UserError, ConfigError, UnknownBehaviourError, BehaviourError) as err:  # input, config, plug-in
         return _fail(args.command, str(err))
     except OSError as err:  # the machine's (disk full, read-only, permissions), not the code's
         if err.errno not in ENVIRONMENT_ERRNOS:

@@ -43,6 +43,8 @@ from saber_sim.training import check_compatible, load_finished_run
 SCORE_COLUMNS = ["episode_id", "t", "model", "seed", "score"]
 FORMAT = "saber-sim-evaluation-v1"  #: ``metrics.json["format"]`` of an evaluation
 RUNS = "runs"  #: the folder of an evaluation's own trained runs (``evaluate --models``)
+#: hidden file marking a folder as an evaluation's, also while its outputs are being moved in
+MARKER = ".saber-sim-evaluation"
 
 
 def score_runs(meta: dict, tensors: FrameTensors, runs: list[str | Path]) -> tuple[pd.DataFrame, pd.DataFrame, dict]:
@@ -146,18 +148,21 @@ def evaluate(
         if plots:
             write_plots(tmp, data, test, tensors, labels, scores, detectors, episodes)
         write_json(tmp / "metrics.json", report)
-        replace_entries(tmp, Path(out), keep=(RUNS,), last="metrics.json")
+        Path(out).mkdir(exist_ok=True)
+        (Path(out) / MARKER).write_text(FORMAT + "\n")
+        replace_entries(tmp, Path(out), keep=(RUNS, MARKER), last="metrics.json")
     return {"table1": t1, "table3": t3, "table3_intensity": t3i, "report": report}
 
 
 def check_out(out: str | Path, overwrite: bool = False) -> Path:
     """Check ``out`` against the output-folder rule (see :func:`evaluate`) before any work; returns it."""
-    return check_output_dir(out, overwrite, is_evaluation, "evaluation", keep=(RUNS,))
+    return check_output_dir(out, overwrite, is_evaluation, "evaluation", keep=(RUNS, MARKER))
 
 
 def is_evaluation(folder: str | Path) -> bool:
-    """Whether ``folder`` holds an evaluation's ``metrics.json``."""
-    return json_format(Path(folder) / "metrics.json") == FORMAT
+    """Whether ``folder`` is an evaluation's output: its ``metrics.json`` or its :data:`MARKER`."""
+    folder = Path(folder)
+    return json_format(folder / "metrics.json") == FORMAT or (folder / MARKER).is_file()
 
 
 def write_plots(

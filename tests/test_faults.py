@@ -267,6 +267,30 @@ def test_kill_9_while_replacing_a_dataset_keeps_the_old_one(tmp_path):
     assert read_meta(out) == old and [p.name for p in tmp_path.iterdir()] == ["ds"]
 
 
+def test_an_evaluation_interrupted_while_moving_in_is_never_complete_looking(tiny_dataset, cvm_run, tmp_path, capsys):
+    out = tmp_path / "eval"
+    argv = ["evaluate", "--data", str(tiny_dataset), "--runs", str(cvm_run), "--out", str(out), "--no-plots"]
+    real, moved = os.replace, []
+
+    def crash_after_two(src, dst):  # the 3rd move of an output into the evaluation folder is interrupted
+        if Path(dst).parent == out:
+            if len(moved) == 2:
+                raise KeyboardInterrupt
+            moved.append(dst)
+        real(src, dst)
+
+    saber_sim.atomic.os.replace = crash_after_two
+    try:
+        assert main(argv) == 130
+    finally:
+        saber_sim.atomic.os.replace = real
+    capsys.readouterr()
+    assert len(moved) == 2 and not (out / "metrics.json").exists()  # some outputs, never the one marking completeness
+    assert "exists; pass --overwrite" in fails(capsys, argv)
+    assert main([*argv, "--overwrite"]) == 0 and json.loads((out / "metrics.json").read_text())["runs"]
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no temporaries left beside it
+
+
 def test_stale_temporaries_of_live_processes_are_left_alone(tmp_path):
     out = tmp_path / "x.txt"
     dead = tmp_path / ".x.txt.saber-tmp-999999999-abc"
@@ -576,7 +600,7 @@ def test_a_tampered_meta_json_is_one_line(tiny_dataset, tmp_path, capsys, edit, 
         ({"scene": {"layout": "spiral"}}, "unknown layout 'spiral'"),
         ({"scene": {"behaviour": "tailgating", "layout": "following", "intensity": float("nan")}}, "intensity"),
         ({"scene": {"behaviour": "tailgating", "layout": "following", "onset": -1}}, "onset"),
-        ({"scene": {"layuot": "following"}}, r"'scene' has unknown keys \['layuot'\] and misses \[\]"),
+        ({"scene": {"layuot": "following"}}, r"'scene' has unknown keys \['layuot'\]; its keys are"),
         ({"duration": float("nan")}, "'duration' must be > 0"),
         ({"policy_frequency": 0}, "'policy_frequency' must be an integer >= 1"),
         ({"simulation_frequency": 7}, "must be a multiple of 'policy_frequency'"),
@@ -598,3 +622,43 @@ def test_the_env_config_is_checked_at_reset(change, message):
     config = {k: {**base[k], **v} if isinstance(v, dict) else v for k, v in change.items()}
     with pytest.raises(ValueError, match=message):  # highway-env resets on construction
         gym.make(envs.ENV_ID, config=config).reset(seed=0)
+
+
+def test_an_interruption_is_one_line_with_status_130(tmp_path, monkeypatch, capsys):
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(generator, "generate_tables", interrupted)
+    assert main(["generate", "--preset", "tiny", "--out", str(tmp_path / "ds"), "--no-progress"]) == 130
+    assert capsys.readouterr().err.strip() == "saber-sim generate: interrupted" and list(tmp_path.iterdir()) == []
+
+
+def test_version_and_the_shared_flags(capsys):
+    from saber_sim import __version__
+    from saber_sim.cli import build_parser
+
+    with pytest.raises(SystemExit) as exit_:
+        main(["--version"])
+    assert exit_.value.code == 0 and capsys.readouterr().out.strip() == f"saber-sim {__version__}"
+    parser = build_parser()
+    for argv in (
+        ["generate", "--out", "x", "--seed", "3", "--no-progress"],
+        ["train", "--model", "m", "--data", "d", "--out", "o", "--seed", "3", "--device", "cpu", "--no-progress"],
+        ["evaluate", "--data", "d", "--out", "o", "--device", "cpu", "--no-progress"],
+        ["stress", "--checkpoint", "c", "--anomaly", "m:C", "--seed", "3", "--no-progress"],
+    ):
+        args = parser.parse_args(argv)
+        assert args.no_progress and getattr(args, "seed", 3) == 3 and getattr(args, "device", "cpu") == "cpu"
+
+
+def test_train_runs_returns_the_run_folders_and_reuses_finished_ones(tiny_dataset, tmp_path):
+    from saber_sim.training import train_runs
+
+    runs = train_runs(["cvm"], range(2), tiny_dataset, tmp_path / "runs", progress=False)
+    assert runs == [tmp_path / "runs" / "cvm-seed0", tmp_path / "runs" / "cvm-seed1"]
+    before = (runs[0] / "checkpoint.pt").read_bytes()
+    assert train_runs(["cvm"], [0], tiny_dataset, tmp_path / "runs", progress=False) == runs[:1]
+    assert (runs[0] / "checkpoint.pt").read_bytes() == before
+    with pytest.raises(UserError, match="unknown model 'gpt'"):
+        train_runs(["cvm", "gpt"], [0], tiny_dataset, tmp_path / "other", progress=False)
+    assert not (tmp_path / "other").exists()  # every name is checked before the first run

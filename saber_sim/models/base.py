@@ -184,4 +184,10 @@ def load_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
             f"{path} is an incomplete or damaged saber-sim checkpoint (needs model, config, state and a finite "
             "threshold); train it again"
         )
+    from saber_sim.models import available
+
+    if ckpt["model"] not in available():
+        raise UserError(
+            f"{path} is a checkpoint of an unknown model {ckpt['model']!r}; this saber-sim has {available()}"
+        )
     return ckpt
