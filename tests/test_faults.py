@@ -488,6 +488,17 @@ def test_a_read_only_output_fails_before_any_episode_runs(tmp_path, monkeypatch,
     assert "(Read-only file system); choose a writable --out" in line and episodes == []
 
 
+def test_a_full_disk_while_writing_is_one_line_and_leaves_nothing(tmp_path, monkeypatch, capsys):
+    def full(self, path, *args, **kwargs):
+        Path(path).write_bytes(b"half a file")
+        raise OSError(errno.ENOSPC, "No space left on device", str(path))
+
+    monkeypatch.setattr(pd.DataFrame, "to_parquet", full)
+    argv = ["generate", "--preset", "tiny", "--train-episodes", "1", "--test-per-class", "0", "--no-progress"]
+    line = fails(capsys, [*argv, "--out", str(tmp_path / "ds")])
+    assert "No space left on device: " in line and list(tmp_path.iterdir()) == []
+
+
 def test_a_file_where_a_folder_should_be_is_one_line(tiny_dataset, cvm_run, tmp_path, capsys):
     blocker = tmp_path / "file"
     blocker.write_text("mine")
