@@ -29,6 +29,13 @@ PLUGIN_WARNING = (
 )
 
 
+class Parser(argparse.ArgumentParser):
+    """argparse, its usage errors printed as the one line of every other mistake."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def _shared(*flags: str) -> argparse.ArgumentParser:
     """A parent parser with the named shared flags: the one definition of --seed, --device and --no-progress."""
     parent = argparse.ArgumentParser(add_help=False)
@@ -409,7 +416,7 @@ def cmd_closed_loop(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="saber-sim", description=__doc__.splitlines()[0])
+    parser = Parser(prog="saber-sim", description=__doc__.splitlines()[0])
     parser.add_argument("--version", action="version", version=f"saber-sim {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
     _add_generate(sub)

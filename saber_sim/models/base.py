@@ -16,6 +16,8 @@ from __future__ import annotations
 
 import math
 import os
+import pickle
+import warnings
 from abc import ABC, abstractmethod
 from pathlib import Path
 from typing import Any, ClassVar
@@ -166,7 +168,13 @@ def load_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
     if not path.is_file():
         raise InputMissingError(f"no checkpoint at {path}" + ("" if not path.is_dir() else " (a folder)"))
     try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+        with warnings.catch_warnings():  # torch warns about pickle protocols of files it then refuses
+            warnings.simplefilter("ignore")
+            ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError:
+        raise UserError(
+            f"{path} is not a saber-sim checkpoint (not a torch file of tensors and plain data only)"
+        ) from None
     except Exception as err:  # torch.load raises many types for files that are not checkpoints
         first = str(err).strip().splitlines()[0][:120] if str(err).strip() else "empty or truncated"
         raise UserError(f"{path} is not a saber-sim checkpoint ({type(err).__name__}: {first})") from None
