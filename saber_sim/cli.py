@@ -22,7 +22,7 @@ from pathlib import Path
 
 from saber_sim import __version__
 from saber_sim.atomic import ENVIRONMENT_ERRNOS
-from saber_sim.errors import OutputExistsError, UserError
+from saber_sim.errors import UserError
 
 PLUGIN_WARNING = (
     "A plug-in is Python code: loading it runs it with your rights, like any import. Load only plug-ins you trust."
@@ -334,13 +334,14 @@ def _add_closed_loop(sub) -> None:
 
     p = sub.add_parser(
         "closed-loop",
+        parents=[_shared("seed", "no-progress")],
         help="passive, reactive and oracle egos in the anomaly's way; alarms calibrated per hour of normal driving",
     )
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--checkpoint", help="run folder or checkpoint.pt (its stored dataset config sets the scenes)")
     src.add_argument("--model", choices=("cvm",), help="an untrained baseline instead of a trained run")
     p.add_argument("--preset", help="with --model: preset id or name (default: maad); a checkpoint brings its own")
-    p.add_argument("--episodes", type=int, default=5, help="anomaly episodes per class (default: 5)")
+    p.add_argument("--episodes", type=_positive, default=5, help="anomaly episodes per class (default: 5)")
     p.add_argument(
         "--false-alarms-per-hour",
         type=float,
@@ -368,40 +369,37 @@ def _add_closed_loop(sub) -> None:
         help=f"operating-curve budgets [1/h] (default: {' '.join(f'{r:g}' for r in RATES)})",
     )
     p.add_argument("--alarm", help="an alarm.json calibrated before for this detector and preset (reactive ego)")
-    p.add_argument("--behaviours", help="comma-separated anomaly classes (default: the preset's)")
+    p.add_argument("--behaviours", nargs="+", type=_name, help="anomaly classes (default: the preset's)")
     p.add_argument(
         "--background-vehicles",
         type=int,
         default=BACKGROUND_VEHICLES,
         help=f"normal drivers besides the scene's (default: {BACKGROUND_VEHICLES})",
     )
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--workers", type=int, default=1, help="parallel processes (results identical to 1)")
+    p.add_argument("--workers", type=_positive, default=1, help="parallel processes (results identical to 1)")
     p.add_argument("--out", help="folder for closed_loop.json, closed_loop.md, alarm.json and plots")
     p.add_argument("--overwrite", action="store_true", help="replace --out if it is a closed-loop output")
-    p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_closed_loop)
 
 
 def cmd_closed_loop(args) -> int:
     from saber_sim.alarms import AlarmRule
     from saber_sim.closed_loop import closed_loop_eval
-    from saber_sim.closed_loop_report import closed_loop_markdown, write_outputs
+    from saber_sim.closed_loop_report import check_out, closed_loop_markdown, write_outputs
     from saber_sim.training import detector_and_preset
 
     detector, preset = detector_and_preset(args.checkpoint, args.model, args.preset)
-    behaviours = [b.strip() for b in args.behaviours.split(",") if b.strip()] if args.behaviours else preset.behaviours
-    if args.out and Path(args.out).exists() and not args.overwrite:
-        raise OutputExistsError(f"output {args.out} exists; pass --overwrite to replace it or choose another --out")
+    if args.out:
+        check_out(args.out, args.overwrite)  # before the long run
     report = closed_loop_eval(
         detector,
         preset,
-        behaviours,
+        args.behaviours or preset.behaviours,
         episodes_per_class=args.episodes,
         false_alarms_per_hour=args.false_alarms_per_hour,
         calibration_hours=args.calibration_hours,
         normal_hours=args.normal_hours,
-        seed=args.seed,
+        seed=_seed(args),
         background_vehicles=args.background_vehicles,
         rates=args.rates,
         alarm=AlarmRule.load(args.alarm) if args.alarm else None,

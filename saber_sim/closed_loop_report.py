@@ -13,9 +13,8 @@ from pathlib import Path
 import numpy as np
 
 from saber_sim.alarms import MIN_EVENTS, AlarmRule
-from saber_sim.atomic import atomic_dir, write_text
+from saber_sim.atomic import check_output_dir, output_dir, write_text
 from saber_sim.closed_loop import EGOS, FORMAT, Setup, count_alarms, detections, hours_of
-from saber_sim.errors import OutputExistsError, UserError
 from saber_sim.jsonable import plain
 
 DANGER_COLLISIONS = 0.25  #: a class is dangerous when the passive ego collides in at least this share
@@ -243,27 +242,24 @@ def write_files(report: dict, folder: str | os.PathLike) -> list[Path]:
     ]
 
 
+def check_out(out: str | os.PathLike, overwrite: bool = False) -> Path:
+    """The output-folder rule for a closed-loop output, checked before the long run (see :mod:`saber_sim.atomic`)."""
+    return check_output_dir(out, overwrite, is_closed_loop_output, "closed-loop output")
+
+
 def write_outputs(report: dict, out: str | os.PathLike, overwrite: bool = False) -> Path:
-    """The run's output folder, published whole (:func:`write_files` in a temporary folder, then moved).
+    """The run's output folder, published whole: :func:`write_files` in a temporary folder, then moved in.
 
     An existing ``out`` is refused, or with ``overwrite`` replaced, and only if it is a
     closed-loop output (it holds a ``closed_loop.json`` of this format): never another folder.
     """
-    out = Path(out)
-    if out.exists():
-        if not overwrite:
-            raise OutputExistsError(f"output {out} exists; pass --overwrite to replace it or choose another --out")
-        if not _is_closed_loop_output(out):
-            raise UserError(
-                f"--overwrite replaces only a closed-loop output folder, and {out} is not one "
-                "(no closed_loop.json); choose another --out"
-            )
-    with atomic_dir(out) as tmp:
+    with output_dir(out, overwrite, is_closed_loop_output, "closed-loop output") as tmp:
         write_files(report, tmp)
-    return out
+    return Path(out)
 
 
-def _is_closed_loop_output(folder: Path) -> bool:
+def is_closed_loop_output(folder: Path) -> bool:
+    """Whether ``folder`` holds a closed-loop report this version wrote."""
     try:
         return json.loads((folder / "closed_loop.json").read_text()).get("format") == FORMAT
     except (OSError, ValueError, AttributeError):

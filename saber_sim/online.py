@@ -83,6 +83,18 @@ def window_scorer(detector: Detector) -> StepScorer:
     return lambda batch, vehicle_ids, t: detector.window_errors(batch)[0, -1]
 
 
+def _number(name: str, value: Any, unit: str, positive: bool = False) -> float:
+    """``value`` as a finite float (and > 0 with ``positive``), or a ValueError naming ``name``."""
+    want = f"a finite number{' > 0' if positive else ''} {unit}"
+    try:
+        x = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be {want}, got {value!r}") from None
+    if not np.isfinite(x) or (positive and x <= 0):
+        raise ValueError(f"{name} must be {want}, got {value!r}")
+    return x
+
+
 class AnomalyScoreWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     """Adds the detector's causal anomaly score and the step's ground truth to ``info``.
 
@@ -142,15 +154,15 @@ class AnomalyScoreWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self.detector = detector if isinstance(detector, Detector) else detector()
         if not isinstance(self.detector, Detector):
             raise TypeError(f"detector must be a Detector or a factory of one, got {type(self.detector).__name__}")
-        self.threshold = self.detector.threshold_ if threshold is None else float(threshold)
-        if self.threshold is None:
+        threshold = self.detector.threshold_ if threshold is None else threshold
+        if threshold is None:
             raise ValueError(f"{self.detector.name} has no threshold_: pass threshold= or fit the detector first")
-        if not np.isfinite(self.threshold):
-            raise ValueError(f"threshold must be a finite number [score units], got {self.threshold}")
-        if sensor_range is not None and not (np.isfinite(sensor_range) and sensor_range > 0):
-            raise ValueError(f"sensor_range must be a finite number > 0 [m] or None, got {sensor_range}")
-        if not (np.isfinite(block) and block > 0):
-            raise ValueError(f"block must be a finite number > 0 [m], got {block}")
+        self.threshold = _number("threshold", threshold, "[score units]")
+        if sensor_range is not None:
+            _number("sensor_range", sensor_range, "[m] or None", positive=True)
+        _number("block", block, "[m]", positive=True)
+        if not isinstance(prefix, str):
+            raise TypeError(f"prefix must be a string, got {type(prefix).__name__}")
         if alarm is not None:
             if not isinstance(alarm, AlarmRule):
                 raise TypeError(f"alarm must be a saber_sim.alarms.AlarmRule, got {type(alarm).__name__}")
