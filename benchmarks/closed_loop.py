@@ -74,26 +74,14 @@ def summary(records: list[dict], delays: list[float | None]) -> tuple[float, flo
 
 def compare_rules(setup: Setup, args) -> None:
     behaviours, seed = list(MAAD_CLASSES), args.seed + 1
-    cal = run_all(
-        "passive",
-        setup,
-        plan(setup.preset, behaviours, 0, args.calibration_hours, seed, "calibration"),
-        args.workers,
-        progress=True,
-    )
-    normal = run_all(
-        "passive",
-        setup,
-        plan(setup.preset, behaviours, 0, args.normal_hours, seed, "normal"),
-        args.workers,
-        progress=True,
-    )
-    anomaly = run_all(
-        "passive",
-        setup,
-        plan(setup.preset, behaviours, args.episodes, 0.0, seed, "anomaly"),
-        args.workers,
-        progress=True,
+    sizes = {
+        "calibration": (0, args.rules_calibration_hours),
+        "normal": (0, args.normal_hours),
+        "anomaly": (args.rules_episodes, 0.0),
+    }
+    cal, normal, anomaly = (
+        run_all("passive", setup, plan(setup.preset, behaviours, n, h, seed, kind), args.workers, progress=True)
+        for kind, (n, h) in sizes.items()
     )
     h_cal, h_norm, dt = hours_of(cal), hours_of(normal), setup.preset.dt
     print(
