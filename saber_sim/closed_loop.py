@@ -62,7 +62,7 @@ from policies.ego import TARGET_SPEEDS, PassiveEgo, ReactiveEgo
 from saber_sim.alarms import MIN_EVENTS, AlarmRule, calibrate, check_rate, fingerprint
 from saber_sim.data.generator import base_config
 from saber_sim.data.presets import Preset
-from saber_sim.data.recorder import Recorder
+from saber_sim.data.recorder import Recorder, StableIds
 from saber_sim.errors import UserError
 from saber_sim.models.base import Detector
 from saber_sim.online import AnomalyScoreWrapper
@@ -255,6 +255,7 @@ def _record(env: DividedHighwayEnv, episode: Episode, steps: int, min_ttc: float
         "min_ttc": 0.0 if env.vehicle.crashed else float(min_ttc),
         "intensity": float(env.scene["intensity"]),
         "table": rec.table() if rec is not None and rec.steps else None,
+        "ego_id": rec.ids([env.vehicle])[0] if rec is not None else None,
     }
 
 
@@ -279,7 +280,10 @@ def _no_warning(env) -> set:
 
 
 def _recorder(setup: Setup) -> Callable[[DividedHighwayEnv], Recorder]:
-    return lambda env: Recorder(env.road, setup.preset.road, setup.preset.dt, 0, setup.preset.block)
+    """A recorder of every vehicle with the wrapper's ids: the ego too, as the others' neighbour (never scored)."""
+    return lambda env: Recorder(
+        env.road, setup.preset.road, setup.preset.dt, 0, setup.preset.block, select=list, ids=StableIds()
+    )
 
 
 def run_passive(setup: Setup, episodes: Sequence[Episode]) -> list[dict]:
@@ -289,17 +293,19 @@ def run_passive(setup: Setup, episodes: Sequence[Episode]) -> list[dict]:
     for ep in episodes:
         rec = drive(env, PassiveEgo(), ep, _no_warning, _recorder(setup))
         table = rec.pop("table")
-        rec["scores"] = [_scores(det, setup.preset, table) for det in setup.detectors]
+        rec["scores"] = [_scores(det, setup.preset, table, rec["ego_id"]) for det in setup.detectors]
         out.append(rec)
     env.close()
     return out
 
 
-def _scores(detector: Detector, preset: Preset, table: pd.DataFrame | None) -> pd.DataFrame:
-    """``t, vehicle_id, score, label`` of one drive: causal scores, NaN before a vehicle's window is full."""
+def _scores(detector: Detector, preset: Preset, table: pd.DataFrame | None, ego_id: int | None) -> pd.DataFrame:
+    """``t, vehicle_id, score, label`` of one drive's vehicles but the ego: causal scores, NaN before a vehicle's
+    window is full."""
     if table is None:
         return pd.DataFrame({"t": [], "vehicle_id": [], "score": [], "label": []})
     _, vehicles = score_table(detector, table, preset.dt, causal=True)
+    vehicles = vehicles[vehicles["vehicle_id"] != ego_id]
     labels = table[["t", "vehicle_id", "label"]]
     return vehicles[["t", "vehicle_id", "score"]].merge(labels, on=["t", "vehicle_id"], how="left")
 

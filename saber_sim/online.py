@@ -115,7 +115,8 @@ class AnomalyScoreWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         sensor_range: [m] score only vehicles within this distance of the ego's centre
             (``env.unwrapped.vehicle``); None scores every vehicle on the road.
         block: [m] lane-node block length; the one of the detector's training data.
-        score_ego: also score the controlled vehicle itself (False: an AV scoring the others).
+        score_ego: also score the controlled vehicle itself (False: an AV scoring the others; it
+            is still recorded, so the others' features see it as their neighbour).
         alarm: an :class:`~saber_sim.alarms.AlarmRule` turning the per-vehicle scores into
             alarms (``anomaly_alarm*`` keys); it must have been calibrated for ``detector``.
         info_key: put everything under ``info[info_key]`` as one dict instead of flat keys.
@@ -223,8 +224,6 @@ class AnomalyScoreWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
     # -- internals ----------------------------------------------------------------------
     def _sensed(self, vehicles: list) -> list:
-        if not self.score_ego:
-            vehicles = [v for v in vehicles if v is not self.env.unwrapped.vehicle]
         if self.sensor_range is None or not vehicles:
             return list(vehicles)
         ego = self.env.unwrapped.vehicle.position
@@ -269,7 +268,8 @@ class AnomalyScoreWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             ids = np.asarray(full, np.int64)
             batch = gather(self._window(ids), np.zeros(1, np.int64), T, self.detector.radius)
             errors = self.scorer(batch, ids, self._t)
-            scores = {vid: float(e) for vid, e in zip(full, errors)}
+            unscored = None if self.score_ego else self.recorder.ids([self.env.unwrapped.vehicle])[0]
+            scores = {vid: float(e) for vid, e in zip(full, errors) if vid != unscored}
         labels = cols["label"]
         k = int(np.argmax(labels))
         if labels[k] == 0:

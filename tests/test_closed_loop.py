@@ -192,6 +192,8 @@ def test_the_offline_passive_drive_equals_the_online_one():
     for _ in range(offline["steps"]):
         online.append(info["vehicle_scores"])
         info = wrapper.step(PassiveEgo().act(wrapper))[4]
+    assert offline["ego_id"] in set(offline["table"]["vehicle_id"])  # the ego is recorded: the others see it
+    vehicles = vehicles[vehicles["vehicle_id"] != offline["ego_id"]]  # but it is not scored
     for t, scores in enumerate(online):
         expected = vehicles[(vehicles["t"] == t) & vehicles["score"].notna()]
         assert scores == pytest.approx(dict(zip(expected["vehicle_id"], expected["score"])))
@@ -204,9 +206,9 @@ def test_the_offline_passive_drive_equals_the_online_one():
 
 
 def _rec(env, setup):
-    from saber_sim.data.recorder import Recorder
+    from saber_sim.data.recorder import Recorder, StableIds
 
-    return Recorder(env.road, setup.preset.road, setup.preset.dt, 0, setup.preset.block)
+    return Recorder(env.road, setup.preset.road, setup.preset.dt, 0, setup.preset.block, select=list, ids=StableIds())
 
 
 # -- the evaluation ---------------------------------------------------------------------------

@@ -295,7 +295,7 @@ def test_recorder_starts_a_new_track_after_a_gap():
     assert set(table.loc[table["t"] == 1, "vehicle_id"]) == set(range(1, len(env.road.vehicles)))
 
 
-def test_score_ego_false_leaves_the_controlled_vehicle_out():
+def test_score_ego_false_scores_the_others_and_keeps_the_ego_as_their_neighbour():
     import gymnasium as gym
 
     import envs
@@ -314,6 +314,15 @@ def test_score_ego_false_leaves_the_controlled_vehicle_out():
         _, _, _, _, info = env.step(1)
     others = {v.vid for v in env.unwrapped.road.vehicles if v is not ego}
     assert info["vehicle_scores"] and set(info["vehicle_scores"]) <= others
+    ego_id = env.recorder.ids([ego])[0]
+    assert ego_id in env.tracks  # recorded: a neighbour in the others' features
+    both = AnomalyScoreWrapper(
+        gym.make(envs.ENV_ID, config={"ego": "agent", "background_vehicles": 2}).unwrapped, CVM(), threshold=1.0
+    )
+    both.reset(seed=0)
+    for _ in range(16):
+        *_, with_ego = both.step(1)
+    assert {k: v for k, v in with_ego["vehicle_scores"].items() if k != ego_id} == info["vehicle_scores"]
 
 
 # -- alarms and the one-dict convention ---------------------------------------------------
