@@ -47,8 +47,9 @@ def documented_commands() -> list[tuple[str, list[str]]]:
 
 
 def _placeholder(args: list[str]) -> bool:
-    """Table cells such as ``--preset P`` name their values in capitals: parse only concrete commands."""
-    return any(re.fullmatch(r"[A-Z][A-Z_.|]*", a) or a in {"F.png|.gif", "mod:Class"} for a in args)
+    """Table cells such as ``--preset P`` name their values in capitals (or ``<...>``): parse only concrete
+    commands."""
+    return any(re.fullmatch(r"[A-Z][A-Z_.|]*", a) or a in {"F.png|.gif", "mod:Class"} or "<" in a for a in args)
 
 
 def test_the_documents_show_commands():
