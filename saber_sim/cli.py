@@ -90,6 +90,14 @@ def cmd_render(args) -> int:
     return 0
 
 
+def _add_recipe(p) -> None:
+    p.add_argument(
+        "--recipe",
+        choices=("fast", "paper"),
+        help="training recipe: fast, or paper (Appendix A's, to reproduce it); default: the model's, fast if any",
+    )
+
+
 def _add_train(sub) -> None:
     p = sub.add_parser("train", help="train a detector on a dataset's normal split")
     p.add_argument("--model", required=True, help="detector name (see --help of evaluate for the list)")
@@ -98,6 +106,7 @@ def _add_train(sub) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--epochs", type=int, help="maximum epochs (default: the model's; early stopping on val)")
     p.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N")
+    _add_recipe(p)
     p.add_argument("--resume", action="store_true", help="continue an interrupted run in --out")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_train)
@@ -115,6 +124,7 @@ def cmd_train(args) -> int:
         device=args.device,
         resume=args.resume,
         progress=not args.no_progress,
+        recipe=args.recipe,
     )
     print(path)
     return 0
@@ -133,6 +143,7 @@ def _add_evaluate(sub) -> None:
     p.add_argument("--models", help=f"train these first (comma-separated; from {', '.join(available())})")
     p.add_argument("--seeds", type=int, default=1, help="with --models: train seeds 0..K-1 of each model")
     p.add_argument("--epochs", type=int, help="with --models: maximum epochs")
+    _add_recipe(p)
     p.add_argument("--device", default="cpu")
     p.add_argument(
         "--episodes", type=int, nargs="*", help="test episodes to plot (default: normal, off-road, wrong-way)"
@@ -163,6 +174,7 @@ def cmd_evaluate(args) -> int:
                     device=args.device,
                     resume=(run / "checkpoint.pt").exists(),
                     progress=not args.no_progress,
+                    recipe=args.recipe,
                 )
                 runs.append(run)
     result = evaluate(

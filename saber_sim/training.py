@@ -31,13 +31,17 @@ def make_detector(
     seed: int = 0,
     device: str = "cpu",
     progress: bool = True,
+    recipe: str | None = None,
     **train_overrides: Any,
 ) -> Detector:
-    """A fresh detector by registry name, with training settings for torch models."""
+    """A fresh detector by registry name, with training settings for torch models.
+
+    ``recipe``: one of the model's training recipes (``fast``, ``paper``; default: the model's own).
+    """
     cls = detector_class(name)
     if not hasattr(cls, "default_train_config"):  # untrained baseline (CVM)
         return cls()
-    train = {"seed": seed, "device": device, "progress": progress, **train_overrides}
+    train = {"seed": seed, "device": device, "progress": progress, "recipe": recipe, **train_overrides}
     if epochs is not None:
         if epochs < 1:
             raise ValueError(f"--epochs must be >= 1, got {epochs}")
@@ -61,6 +65,7 @@ def train_run(
     device: str = "cpu",
     resume: bool = False,
     progress: bool = True,
+    recipe: str | None = None,
     **train_overrides: Any,
 ) -> Path:
     """Train ``name`` on ``data``'s train split (val for early stopping and the threshold); returns the checkpoint."""
@@ -78,9 +83,14 @@ def train_run(
             return path
         if previous["model"] != name:
             raise ValueError(f"--resume: {path} is a {previous['model']!r} run, not {name!r}")
+        trained = previous["config"].get("train", {}).get("recipe", "paper")
+        if recipe is not None and recipe != trained:
+            raise ValueError(f"--resume: {path} trains with recipe {trained!r}, not {recipe!r}; drop --recipe")
         det = detector_from_checkpoint(previous)
     else:
-        det = make_detector(name, epochs=epochs, seed=seed, device=device, progress=progress, **train_overrides)
+        det = make_detector(
+            name, epochs=epochs, seed=seed, device=device, progress=progress, recipe=recipe, **train_overrides
+        )
     splits = load_splits(data)
     extra = {"dataset": meta, "seed": seed}
     if not hasattr(det, "training_state"):

@@ -421,16 +421,35 @@ class SaberStepScorer:
         return np.where(batch.vehicle_mask[0], err, np.nan)
 
 
+#: the fast recipe (see ``benchmarks/recipe.py``): the paper's loss and architecture, trained with a 20x larger
+#: peak lr after a short warm-up and a cosine decay over a fixed budget, gradient clipping, larger batches,
+#: precomputed windows and denormals flushed; the best validation epoch is kept, as in the paper recipe
+FAST_RECIPE = {
+    "epochs": 60,
+    "lr": 1e-3,
+    "batch_size": 64,
+    "warmup_epochs": 2,
+    "cosine": True,
+    "grad_clip": 1.0,
+    "patience": None,
+    "flush_denormal": True,
+}
+
+
 class SaberVAE(SaberDetector):
     name = "saber-vae"
     Config = SaberVAEConfig
     train_defaults = {"lr": 5e-5, "batch_size": 32}
+    extra_recipes = {"fast": FAST_RECIPE}
+    default_recipe = "fast"
 
 
 class SaberAE(SaberDetector):
     name = "saber-ae"
     Config = SaberAEConfig
     train_defaults = {"lr": 5e-5, "batch_size": 64}
+    extra_recipes = {"fast": FAST_RECIPE}
+    default_recipe = "fast"
 
 
 class AttLSTMVAE(SaberDetector):

@@ -38,7 +38,8 @@ from __future__ import annotations
 import copy
 import math
 import warnings
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, fields
 from typing import Any, ClassVar
 
@@ -52,7 +53,7 @@ from saber_sim.models.base import Detector
 
 #: ``on_epoch_end(epoch, train_loss, val_loss)``; epoch counts from 0, val_loss is None without val
 EpochCallback = Callable[[int, float, float | None], None]
-OPTIMIZERS = ("adam", "sgd")
+OPTIMIZERS = ("adam", "adamw", "sgd")
 
 
 @dataclass
@@ -65,25 +66,38 @@ class ModelConfig:
 
 @dataclass
 class TrainConfig:
-    """Optimisation settings; defaults are Adam with L2 weight decay and a constant lr (Appendix A)."""
+    """Optimisation settings; defaults are Adam with L2 weight decay and a constant lr (Appendix A).
+
+    A model's named recipes (:attr:`TorchDetector.recipes`) are overrides of these defaults;
+    ``recipe`` records which one a config started from.
+    """
 
     epochs: int = 500
-    lr: float = 1e-3  #: initial learning rate
+    lr: float = 1e-3  #: initial (peak, with warm-up) learning rate
     batch_size: int = 64  #: training windows per step
-    weight_decay: float = 1e-6  #: L2 penalty added to the gradient (Adam and SGD alike)
-    optimizer: str = "adam"  #: "adam" or "sgd"
+    #: Adam/SGD: L2 penalty added to the gradient; AdamW: decoupled decay (times lr) per step
+    weight_decay: float = 1e-6
+    optimizer: str = "adam"  #: "adam", "adamw" or "sgd"
     #: SGD momentum; 0 is plain SGD, as MAAD's ``torch.optim.SGD(params, lr)``; must be 0 for Adam
     momentum: float = 0.0
     #: StepLR: lr times ``lr_gamma`` every ``lr_step`` epochs (None: constant lr)
     lr_step: int | None = None
     lr_gamma: float = 0.1  #: StepLR decay factor (torch's default)
+    warmup_epochs: int = 0  #: lr rises linearly to ``lr`` over these first epochs
+    cosine: bool = False  #: after warm-up, lr follows a half cosine from ``lr`` towards 0 at ``epochs``
+    grad_clip: float | None = None  #: clip the global gradient L2 norm to this before each step (None: off)
     #: stop after this many epochs without a better validation loss (None: run all epochs)
     patience: int | None = 50
     seed: int = 0
     device: str = "cpu"  #: "cpu", "cuda" or "cuda:<i>"
     num_threads: int | None = None  #: torch CPU threads, process-wide, set on construction (None: keep)
+    #: flush denormal floats to zero while training and scoring (CPU; trained weights produce many)
+    flush_denormal: bool = False
+    #: precompute every training and validation window once when they fit in this many MiB (0: per batch)
+    window_cache_mb: float = 512.0
     eval_batch_size: int = 256  #: windows per scoring / validation batch
     progress: bool = True  #: tqdm bar over epochs
+    recipe: str = "paper"  #: the named recipe these settings started from (recorded in checkpoints)
 
     def __post_init__(self) -> None:
         if self.optimizer not in OPTIMIZERS:
@@ -96,18 +110,39 @@ class TrainConfig:
             raise ValueError(f"lr_step must be >= 1 epoch or None, got {self.lr_step}")
         if not 0.0 < self.lr_gamma <= 1.0:
             raise ValueError(f"lr_gamma must be in (0, 1], got {self.lr_gamma}")
+        if self.warmup_epochs < 0:
+            raise ValueError(f"warmup_epochs must be >= 0, got {self.warmup_epochs}")
+        if self.lr_step is not None and (self.cosine or self.warmup_epochs):
+            raise ValueError("lr_step (StepLR) excludes cosine and warmup_epochs: choose one schedule")
+        if self.grad_clip is not None and self.grad_clip <= 0:
+            raise ValueError(f"grad_clip must be > 0 or None, got {self.grad_clip}")
+        if self.window_cache_mb < 0:
+            raise ValueError(f"window_cache_mb must be >= 0, got {self.window_cache_mb}")
 
     def make_optimizer(self, params: Iterable[nn.Parameter]) -> torch.optim.Optimizer:
         """The configured optimiser over ``params``."""
         if self.optimizer == "sgd":
             return torch.optim.SGD(params, lr=self.lr, momentum=self.momentum, weight_decay=self.weight_decay)
+        if self.optimizer == "adamw":
+            return torch.optim.AdamW(params, lr=self.lr, weight_decay=self.weight_decay)
         return torch.optim.Adam(params, lr=self.lr, weight_decay=self.weight_decay)
 
-    def make_scheduler(self, optimizer: torch.optim.Optimizer) -> torch.optim.lr_scheduler.StepLR | None:
-        """The per-epoch StepLR schedule of ``optimizer``, or None for a constant lr."""
-        if self.lr_step is None:
+    def make_scheduler(self, optimizer: torch.optim.Optimizer) -> torch.optim.lr_scheduler.LRScheduler | None:
+        """The per-epoch lr schedule of ``optimizer`` (StepLR, or warm-up and cosine), or None for a constant lr."""
+        if self.lr_step is not None:
+            return torch.optim.lr_scheduler.StepLR(optimizer, step_size=self.lr_step, gamma=self.lr_gamma)
+        if not (self.cosine or self.warmup_epochs):
             return None
-        return torch.optim.lr_scheduler.StepLR(optimizer, step_size=self.lr_step, gamma=self.lr_gamma)
+        return torch.optim.lr_scheduler.LambdaLR(optimizer, lambda epoch: self.lr_factor(epoch))
+
+    def lr_factor(self, epoch: int) -> float:
+        """Multiplier of ``lr`` in ``epoch`` (from 0) under warm-up and cosine."""
+        w = self.warmup_epochs
+        if epoch < w:
+            return (epoch + 1) / (w + 1)
+        if not self.cosine:
+            return 1.0
+        return 0.5 * (1.0 + math.cos(math.pi * (epoch - w) / max(1, self.epochs - w)))
 
 
 @dataclass
@@ -144,12 +179,69 @@ def l2(a: Tensor, b: Tensor, eps: float = 0.0) -> Tensor:
     return torch.sqrt(((a - b) ** 2).sum(-1) + eps)
 
 
+def window_bytes(n_slots: int, window: int) -> int:
+    """Bytes of one window's :class:`WindowTensors` (all fields) with ``n_slots`` vehicle slots."""
+    per_step = n_slots * (2 * 4 + 6 * 4 + 3 + 2 * 8) + n_slots * n_slots * (2 * 4 + 1)
+    return window * per_step + n_slots
+
+
+class WindowSource:
+    """Windows of one frame set by index: precomputed once as tensors on the device when they fit
+    in ``cache_mb`` MiB (a batch is then an index into them), otherwise gathered batch by batch."""
+
+    def __init__(
+        self,
+        frames: FrameTensors,
+        starts: np.ndarray,
+        window: int,
+        radius: float,
+        device: torch.device,
+        cache_mb: float = 0.0,
+        chunk: int = 1024,
+    ) -> None:
+        self.frames, self.starts, self.window, self.radius, self.device = frames, starts, window, radius, device
+        self.tensors: WindowTensors | None = None
+        if len(starts) and len(starts) * window_bytes(frames.n_slots, window) <= cache_mb * 2**20:
+            parts = [self._gather(starts[i : i + chunk]) for i in range(0, len(starts), chunk)]
+            self.tensors = WindowTensors(
+                **{f.name: torch.cat([getattr(b, f.name) for b in parts]) for f in fields(WindowTensors)}
+            )
+
+    def __len__(self) -> int:
+        return len(self.starts)
+
+    def _gather(self, starts: np.ndarray) -> WindowTensors:
+        return to_tensors(gather(self.frames, starts, self.window, self.radius), self.device)
+
+    def batch(self, index: np.ndarray) -> WindowTensors:
+        """The windows ``starts[index]``."""
+        if self.tensors is None:
+            return self._gather(self.starts[index])
+        i = torch.as_tensor(index, device=self.device)
+        return WindowTensors(**{f.name: getattr(self.tensors, f.name)[i] for f in fields(WindowTensors)})
+
+
+@contextmanager
+def flushed_denormals(enabled: bool) -> Iterator[None]:
+    """Flush denormal floats to zero inside the block (if ``enabled`` and supported), then restore torch's default."""
+    if not (enabled and torch.set_flush_denormal(True)):
+        yield
+        return
+    try:
+        yield
+    finally:
+        torch.set_flush_denormal(False)
+
+
 class TorchDetector(Detector):
     """A detector backed by an ``nn.Module``; see the module docstring for the subclass contract."""
 
     Config: ClassVar[type[ModelConfig]] = ModelConfig
-    #: TrainConfig overrides for this model (e.g. the paper's lr and batch size)
+    #: TrainConfig overrides of this model's published recipe, "paper" (e.g. the paper's lr and batch size)
     train_defaults: ClassVar[dict[str, Any]] = {}
+    #: further named recipes, each a full set of TrainConfig overrides (like ``train_defaults``)
+    extra_recipes: ClassVar[dict[str, dict[str, Any]]] = {}
+    default_recipe: ClassVar[str] = "paper"  #: the recipe a new detector trains with unless told otherwise
 
     def __init__(self, config: ModelConfig | None = None, train: TrainConfig | dict[str, Any] | None = None) -> None:
         """``train``: a full TrainConfig, or a dict of overrides on :meth:`default_train_config`."""
@@ -169,11 +261,22 @@ class TorchDetector(Detector):
             self.module = self.build().to(self.device)
         self.history: list[list[float | None]] = []  #: [train_loss, val_loss] per epoch
         self._progress: _Progress | None = None
+        self._sources: list[WindowSource] = []  #: windows precomputed for the fit in progress
 
     @classmethod
-    def default_train_config(cls, **overrides: Any) -> TrainConfig:
-        """This model's TrainConfig: TrainConfig defaults, then ``train_defaults``, then ``overrides``."""
-        return TrainConfig(**{**cls.train_defaults, **overrides})
+    def recipes(cls) -> dict[str, dict[str, Any]]:
+        """Name -> TrainConfig overrides of every training recipe of this model ("paper" first)."""
+        return {"paper": cls.train_defaults, **cls.extra_recipes}
+
+    @classmethod
+    def default_train_config(cls, recipe: str | None = None, **overrides: Any) -> TrainConfig:
+        """This model's TrainConfig: TrainConfig defaults, then ``recipe``'s (default: ``default_recipe``), then
+        ``overrides``."""
+        name = cls.default_recipe if recipe is None else recipe
+        recipes = cls.recipes()
+        if name not in recipes:
+            raise ValueError(f"{cls.name} has no training recipe {name!r}; its recipes: {', '.join(recipes)}")
+        return TrainConfig(**{**recipes[name], **overrides, "recipe": name})
 
     # -- subclass hooks -----------------------------------------------------------------
     def build(self) -> nn.Module:
@@ -214,7 +317,25 @@ class TorchDetector(Detector):
         if resume is not None:
             self._resume(prog, resume)
         self._progress = prog
+        with flushed_denormals(cfg.flush_denormal):
+            self._sources = [self._source(train, starts, cfg.window_cache_mb)]
+            if val is not None:
+                self._sources.append(self._source(val, window_starts(val, self.window), cfg.window_cache_mb))
+            try:
+                self._run_epochs(prog, train, val, starts, on_epoch_end)
+            finally:
+                self._sources = []
+        self.module.load_state_dict(prog.best_state)
 
+    def _run_epochs(
+        self,
+        prog: _Progress,
+        train: FrameTensors,
+        val: FrameTensors | None,
+        starts: np.ndarray,
+        on_epoch_end: EpochCallback | None,
+    ) -> None:
+        cfg, opt, shuffle = self.train_config, prog.optimizer, prog.shuffle
         last = prog.epoch if self._patience_spent(prog) else cfg.epochs
         bar = tqdm(
             range(prog.epoch, last), initial=prog.epoch, total=cfg.epochs, desc=self.name, disable=not cfg.progress
@@ -246,7 +367,6 @@ class TorchDetector(Detector):
             if self._patience_spent(prog):
                 break
         bar.close()
-        self.module.load_state_dict(prog.best_state)
 
     def _patience_spent(self, prog: _Progress) -> bool:
         return self.train_config.patience is not None and prog.bad_epochs >= self.train_config.patience
@@ -264,34 +384,46 @@ class TorchDetector(Detector):
         prog.best_state = resume["best_state_dict"]
         self.history = [list(h) for h in resume["history"]]
 
+    def _source(self, frames: FrameTensors, starts: np.ndarray, cache_mb: float = 0.0) -> WindowSource:
+        """The windows ``starts`` of ``frames``: the ones :meth:`_fit` precomputed, else gathered per batch."""
+        for source in self._sources:
+            if source.frames is frames and np.array_equal(source.starts, starts):
+                return source
+        return WindowSource(frames, starts, self.window, self.radius, self.device, cache_mb)
+
     def _train_epoch(
         self, frames: FrameTensors, starts: np.ndarray, opt: torch.optim.Optimizer, shuffle: torch.Generator
     ) -> float:
+        cfg = self.train_config
+        source = self._source(frames, starts)
         self.module.train()
         order = torch.randperm(len(starts), generator=shuffle).numpy()
-        total, count = 0.0, 0
-        for i in range(0, len(order), self.train_config.batch_size):
-            s = starts[order[i : i + self.train_config.batch_size]]
-            loss = self.loss(self.module, to_tensors(gather(frames, s, self.window, self.radius), self.device))
+        total = 0.0
+        for i in range(0, len(order), cfg.batch_size):
+            index = order[i : i + cfg.batch_size]
+            loss = self.loss(self.module, source.batch(index))
             if not torch.isfinite(loss):
                 return math.nan  # diverged: _fit stops here and keeps the best weights
             opt.zero_grad(set_to_none=True)
             loss.backward()
+            if cfg.grad_clip is not None:
+                nn.utils.clip_grad_norm_(self.module.parameters(), cfg.grad_clip)
             opt.step()
-            total += loss.item() * len(s)
-            count += len(s)
-        return total / count
+            total += loss.item() * len(index)
+        return total / len(order)
 
     def validation_loss(self, frames: FrameTensors) -> float:
         """Mean :meth:`loss` over all windows of ``frames``, eval mode (weighted by windows per batch)."""
         starts = window_starts(frames, self.window)
         if len(starts) == 0:
             raise ValueError(f"{self.name}: no validation windows of {self.window} steps")
+        source = self._source(frames, starts)
         self.module.eval()
         total = 0.0
         with torch.no_grad():
-            for s, batch in self._batches(frames, starts):
-                total += self.loss(self.module, to_tensors(batch, self.device)).item() * len(s)
+            for i in range(0, len(starts), self.eval_batch_size):
+                index = np.arange(i, min(i + self.eval_batch_size, len(starts)))
+                total += self.loss(self.module, source.batch(index)).item() * len(index)
         return total / len(starts)
 
     def training_state(self) -> dict[str, Any]:
@@ -320,7 +452,7 @@ class TorchDetector(Detector):
     def window_errors(self, batch: WindowBatch) -> np.ndarray:
         """Per-step errors ``(B, T, N)`` from :meth:`errors`, NaN for vehicles not in the window."""
         self.module.eval()
-        with torch.no_grad():
+        with torch.no_grad(), flushed_denormals(self.train_config.flush_denormal):
             e = self.errors(self.module, to_tensors(batch, self.device))
         e = e.detach().to("cpu", torch.float64).numpy()
         return np.where(batch.vehicle_mask[:, None, :], e, np.nan)
@@ -353,7 +485,7 @@ class _Progress:
     """Training state carried across epochs (and across a resume)."""
 
     optimizer: torch.optim.Optimizer
-    scheduler: torch.optim.lr_scheduler.StepLR | None  #: stepped after every epoch
+    scheduler: torch.optim.lr_scheduler.LRScheduler | None  #: stepped after every epoch
     shuffle: torch.Generator
     best_state: dict[str, Tensor]
     epoch: int = 0  #: finished epochs

@@ -1,0 +1,135 @@
+"""Training recipes: recorded in checkpoints, kept through --resume, fast beats paper per epoch; fit-loop levers."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import pytest
+import torch
+
+from saber_sim.cli import main
+from saber_sim.data.io import read_meta
+from saber_sim.features import window_starts
+from saber_sim.models import detector_class, load_checkpoint
+from saber_sim.models.base import save_checkpoint
+from saber_sim.models.torch_base import TrainConfig
+from saber_sim.training import CHECKPOINT, load_splits, make_detector
+
+TINY_NET = {"embed_size": 8, "latent_size": 3, "attention_size": 16}
+
+
+def _train(capsys, *args: str) -> tuple[int, str]:
+    """``saber-sim train ARGS --no-progress``: exit code and stderr."""
+    code = main(["train", *args, "--no-progress"])
+    return code, capsys.readouterr().err
+
+
+@pytest.fixture(scope="module")
+def splits(tiny_dataset):
+    return load_splits(tiny_dataset)
+
+
+@pytest.fixture
+def interrupted_run(tiny_dataset, splits, tmp_path, interrupted_fit) -> Path:
+    """A saber-vae run folder of the paper recipe (3 epochs) that crashed after its first epoch."""
+    run = tmp_path / "run"
+    det = make_detector("saber-vae", recipe="paper", epochs=3, progress=False)
+    interrupted_fit(det, splits["train"], splits["val"], tmp_path / "partial.pt", after_epoch=0)
+    ckpt = {**load_checkpoint(tmp_path / "partial.pt"), "dataset": read_meta(tiny_dataset), "complete": False}
+    save_checkpoint(ckpt, run / CHECKPOINT)
+    return run
+
+
+def test_every_saber_model_has_both_recipes_and_fast_is_the_default():
+    for name in ("saber-vae", "saber-ae"):
+        cls = detector_class(name)
+        assert list(cls.recipes()) == ["paper", "fast"]
+        assert cls.default_train_config().recipe == "fast"
+        paper = cls.default_train_config(recipe="paper")
+        assert (paper.recipe, paper.lr, paper.optimizer, paper.cosine) == ("paper", 5e-5, "adam", False)
+    with pytest.raises(ValueError, match="no training recipe 'fast'; its recipes: paper"):
+        make_detector("stgae", recipe="fast")
+
+
+def test_recipe_is_recorded_and_resume_keeps_it_or_refuses_another(tiny_dataset, interrupted_run, capsys):
+    before = (interrupted_run / CHECKPOINT).read_bytes()
+    args = ("--model", "saber-vae", "--data", str(tiny_dataset), "--out", str(interrupted_run), "--resume")
+    code, err = _train(capsys, *args, "--recipe", "fast")
+    assert code == 2 and "trains with recipe 'paper', not 'fast'; drop --recipe" in err
+    assert (interrupted_run / CHECKPOINT).read_bytes() == before
+
+    code, err = _train(capsys, *args)
+    assert code == 0, err
+    ckpt = load_checkpoint(interrupted_run / CHECKPOINT)
+    assert ckpt["complete"] and len(ckpt["history"]) == 3
+    assert ckpt["config"]["train"]["recipe"] == "paper" and ckpt["config"]["train"]["lr"] == 5e-5
+
+
+def test_a_new_run_records_its_recipe(tiny_dataset, tmp_path, capsys):
+    for recipe in ("fast", "paper"):
+        run = tmp_path / recipe
+        code, err = _train(
+            capsys,
+            "--model",
+            "saber-ae",
+            "--data",
+            str(tiny_dataset),
+            "--out",
+            str(run),
+            "--epochs",
+            "1",
+            "--recipe",
+            recipe,
+        )
+        assert code == 0, err
+        assert load_checkpoint(run / CHECKPOINT)["config"]["train"]["recipe"] == recipe
+
+
+@pytest.mark.parametrize("name", ["saber-vae", "saber-ae"])
+def test_fast_recipe_lowers_the_validation_loss_faster_than_the_paper_recipe(name, splits):
+    best = {}
+    for recipe in ("paper", "fast"):
+        det = make_detector(name, recipe=recipe, epochs=3, progress=False)
+        det.fit(splits["train"], splits["val"])
+        best[recipe] = min(v for _, v in det.history)
+    assert best["fast"] < best["paper"]
+
+
+def test_precomputed_windows_train_exactly_like_windows_gathered_per_batch(splits):
+    cls = detector_class("saber-vae")
+    runs = []
+    for cache_mb in (0.0, 512.0):
+        train = {"epochs": 2, "batch_size": 16, "patience": None, "progress": False, "window_cache_mb": cache_mb}
+        runs.append(cls(cls.Config(**TINY_NET), train=train).fit(splits["train"], splits["val"]))
+    assert runs[0].history == runs[1].history
+    for k, v in runs[0].module.state_dict().items():
+        torch.testing.assert_close(runs[1].module.state_dict()[k], v, rtol=0, atol=0)
+
+
+def test_warmup_then_cosine_schedule():
+    cfg = TrainConfig(epochs=10, warmup_epochs=2, cosine=True)
+    factors = [cfg.lr_factor(e) for e in range(10)]
+    assert factors[:3] == pytest.approx([1 / 3, 2 / 3, 1.0])
+    assert all(a > b for a, b in zip(factors[2:], factors[3:])) and 0 < factors[-1] < 0.05
+    assert TrainConfig(warmup_epochs=0).make_scheduler(torch.optim.SGD([torch.zeros(1)], lr=1.0)) is None
+    with pytest.raises(ValueError, match="lr_step"):
+        TrainConfig(lr_step=10, cosine=True)
+    with pytest.raises(ValueError, match="grad_clip"):
+        TrainConfig(grad_clip=0.0)
+
+
+def test_gradient_clipping_bounds_every_step(splits):
+    """Plain SGD moves the weights by at most lr x grad_clip (global L2 norm) per step; unclipped, further."""
+    cls = detector_class("saber-vae")
+    steps = math.ceil(len(window_starts(splits["train"])) / 16)
+    moved = {}
+    for clip in (None, 1e-3):
+        train = {"epochs": 1, "batch_size": 16, "patience": None, "progress": False, "optimizer": "sgd"}
+        det = cls(cls.Config(**TINY_NET), train={**train, "lr": 0.1, "weight_decay": 0.0, "grad_clip": clip})
+        before = {k: v.clone() for k, v in det.module.state_dict().items()}
+        det.fit(splits["train"])
+        after = det.module.state_dict()
+        moved[clip] = math.sqrt(sum(float(((after[k] - v) ** 2).sum()) for k, v in before.items()))
+    bound = steps * 0.1 * 1e-3
+    assert 0 < moved[1e-3] <= bound * (1 + 1e-4) < moved[None]
