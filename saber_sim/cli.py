@@ -156,6 +156,7 @@ def _add_evaluate(sub) -> None:
 def cmd_evaluate(args) -> int:
     from saber_sim.evaluation import evaluate
     from saber_sim.metrics import to_markdown
+    from saber_sim.paper import headline, table1_with_paper, table3_with_paper
     from saber_sim.training import train_run
 
     runs = list(args.runs)
@@ -183,8 +184,14 @@ def cmd_evaluate(args) -> int:
     print(
         f"dataset {result['report']['dataset']['preset']} (content {result['report']['dataset']['content_hash'][:12]})"
     )
-    print("\nTable 1 (percent, mean ± std over seeds)\n" + to_markdown(result["table1"]))
-    print("Table 3: AUROC per anomaly class\n" + to_markdown(result["table3"]))
+    print(
+        "\nTable 1 (percent, mean ± std over seeds; the paper's figures on MAAD below each model)\n"
+        + to_markdown(table1_with_paper(result["table1"]))
+    )
+    print("Table 3: AUROC per anomaly class (paper: on MAAD)\n" + to_markdown(table3_with_paper(result["table3"])))
+    summary = headline(result["table1"], result["table3"])
+    if summary:
+        print(summary + "\n")
     print(f"outputs in {args.out}")
     return 0
 
