@@ -1,15 +1,20 @@
-"""Quality targets of issue 3 on the frozen ``maad`` preset: train seeds 0-4, evaluate, check.
+"""Quality targets on the frozen ``maad`` preset: train seeds 0-4, evaluate, check; optionally ship the runs.
 
-    python benchmarks/quality.py [--data data/maad] [--out out/quality] [--epochs 100]
-                                 [--models saber-vae,saber-ae,stgae-kde,cvm] [--seeds 5]
+    python benchmarks/quality.py [--data data/maad] [--out out/quality] [--recipe fast|paper] [--epochs N]
+                                 [--models saber-vae,saber-ae,stgae-kde,cvm] [--seeds 5] [--ship pretrained]
 
-Trains (or resumes / reuses) every run with ``evaluate.py --models ... --seeds K`` and then
-prints each run's training length (epochs run, best validation epoch, whether early stopping
-ended it) and each target with its measured value. Every run is reported; none is re-run or
-dropped. ``--epochs`` caps every model's epochs; a run already complete in ``OUT/runs`` is
-reused as it is (for instance STGAE-KDE trained for its published 250 epochs with ``train.py``).
-Targets: SABeR-VAE and SABeR-AE wrong-way AUROC >= 0.97; SABeR-VAE overall AUROC and
-AUPR-Abnormal mean - std above CVM's and STGAE-KDE's (mean); SABeR-VAE AUROC std <= 1.5 points.
+Trains (or resumes / reuses) every run ``OUT/runs/MODEL-seedK`` with each model's ``--recipe``
+(default: its own, fast where it has one) and ``--epochs`` (default: the recipe's), evaluates
+them all with ``saber-sim evaluate`` and prints each run's training (recipe, epochs run, best
+validation epoch, how it ended, wall time and time per epoch of runs trained by this call, the
+1-minute load average when it finished) and each target with its measured value. Every run is
+reported; none is re-run or dropped. A run already complete in ``OUT/runs`` is reused as it is.
+
+``--ship DIR`` then copies every trained run's checkpoint to ``DIR/MODEL-seedK/checkpoint.pt``
+beside the evaluation's ``metrics.json``, ``table1.md`` and ``table3.md``: the pretrained runs.
+Targets: SABeR-VAE and SABeR-AE wrong-way AUROC >= 0.97 (every run); SABeR-VAE AUROC >= 0.86 and
+AUPR-Abnormal >= 0.55 (mean), overall AUROC and AUPR-Abnormal mean - std above CVM's and
+STGAE-KDE's (mean); SABeR-VAE AUROC std <= 1.5 points.
 """
 
 from __future__ import annotations
@@ -17,12 +22,20 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
+import shutil
+import time
 from pathlib import Path
 
 import pandas as pd
+import torch
 
+from saber_sim.atomic import write_atomic
 from saber_sim.cli import main as cli
 from saber_sim.models import load_checkpoint
+from saber_sim.training import CHECKPOINT, train_run
+
+SHIPPED_FILES = ("metrics.json", "table1.md", "table3.md")
 
 
 def check(report: dict) -> list[tuple[str, str, bool]]:
@@ -43,6 +56,10 @@ def check(report: dict) -> list[tuple[str, str, bool]]:
             )
     if "saber-vae" in stats.index:
         vae = stats.loc["saber-vae"]
+        for metric, floor in (("auroc", 0.86), ("aupr_abnormal", 0.55)):
+            low = runs.loc[runs["model"] == "saber-vae", metric].min()
+            mean = vae[(metric, "mean")]
+            rows.append((f"saber-vae {metric} >= {floor} (mean)", f"{mean:.3f} (min {low:.3f})", bool(mean >= floor)))
         for metric in ("auroc", "aupr_abnormal"):
             low = vae[(metric, "mean")] - vae[(metric, "std")]
             for other in ("cvm", "stgae-kde"):
@@ -56,22 +73,61 @@ def check(report: dict) -> list[tuple[str, str, bool]]:
     return rows
 
 
-def training_lengths(runs: Path) -> list[tuple[str, int, int, str]]:
-    """(run, epochs run, best validation epoch counted from 1, how it ended) per trained run in ``runs``."""
+def training_lengths(runs: Path) -> list[tuple[str, str, int, int, str]]:
+    """(run, recipe, epochs run, best validation epoch counted from 1, how it ended) per trained run in ``runs``."""
     rows = []
-    for path in sorted(runs.glob("*/checkpoint.pt")):
+    for path in sorted(runs.glob(f"*/{CHECKPOINT}")):
         ckpt = load_checkpoint(path)
         history = ckpt.get("history")
         if not history:  # untrained baseline
             continue
         val = [math.inf if v is None else v for _, v in history]
         best = 1 + min(range(len(val)), key=val.__getitem__)
+        train = ckpt["config"]["train"]
         if history[-1][0] is None:  # a non-finite train loss, saved as None
             ended = f"diverged in epoch {len(history)}"
         else:
-            ended = "early stop" if len(history) < ckpt["config"]["train"]["epochs"] else "all epochs"
-        rows.append((path.parent.name, len(history), best, ended))
+            ended = "early stop" if len(history) < train["epochs"] else "all epochs"
+        rows.append((path.parent.name, train.get("recipe", "paper"), len(history), best, ended))
     return rows
+
+
+def train_all(args, runs: Path) -> dict[str, tuple[float, float, float]]:
+    """Train (resume, or reuse) every run; ``{run: (wall s, CPU s, load average)}`` of those started afresh here."""
+    timed = {}
+    for model in [m.strip() for m in args.models.split(",") if m.strip()]:
+        for seed in range(args.seeds):
+            run = runs / f"{model}-seed{seed}"
+            path = run / CHECKPOINT
+            if path.exists() and load_checkpoint(path).get("complete", True):
+                continue
+            fresh = not path.exists()
+            wall, cpu = time.perf_counter(), time.process_time()
+            train_run(
+                model,
+                args.data,
+                run,
+                seed=seed,
+                epochs=args.epochs,
+                device=args.device,
+                resume=not fresh,
+                progress=False,
+                recipe=args.recipe if model != "cvm" else None,
+            )
+            if fresh:
+                timed[run.name] = (time.perf_counter() - wall, time.process_time() - cpu, os.getloadavg()[0])
+    return timed
+
+
+def ship(out: Path, runs: Path, dest: Path) -> None:
+    """Copy the trained runs' checkpoints and the evaluation's summary files to ``dest``."""
+    for path in sorted(runs.glob(f"*/{CHECKPOINT}")):
+        if load_checkpoint(path).get("history"):  # trained models only; CVM needs no file
+            target = dest / path.parent.name / CHECKPOINT
+            target.parent.mkdir(parents=True, exist_ok=True)
+            write_atomic(target, lambda tmp, src=path: shutil.copyfile(src, tmp))
+    for name in SHIPPED_FILES:
+        write_atomic(dest / name, lambda tmp, src=out / name: shutil.copyfile(src, tmp))
 
 
 def main() -> None:
@@ -80,33 +136,34 @@ def main() -> None:
     ap.add_argument("--out", default="out/quality")
     ap.add_argument("--models", default="saber-vae,saber-ae,stgae-kde,cvm")
     ap.add_argument("--seeds", type=int, default=5)
-    ap.add_argument("--epochs", type=int, default=100)
+    ap.add_argument("--recipe", choices=("fast", "paper"), help="training recipe (default: each model's own)")
+    ap.add_argument("--epochs", type=int, help="maximum epochs (default: the recipe's)")
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--ship", type=Path, help="copy the trained runs and the evaluation summary to this folder")
     args = ap.parse_args()
-    code = cli(
-        [
-            "evaluate",
-            "--data",
-            args.data,
-            "--models",
-            args.models,
-            "--seeds",
-            str(args.seeds),
-            "--epochs",
-            str(args.epochs),
-            "--out",
-            args.out,
-            "--no-progress",
-        ]
-    )
+    out, runs = Path(args.out), Path(args.out) / "runs"
+    timed = train_all(args, runs)
+    evaluated = [str(p) for m in args.models.split(",") for p in sorted(runs.glob(f"{m.strip()}-seed*"))]
+    code = cli(["evaluate", "--data", args.data, "--runs", *evaluated, "--out", args.out, "--no-progress"])
     if code:
         raise SystemExit(code)
-    report = json.loads((Path(args.out) / "metrics.json").read_text())
-    print("\n| run | epochs run | best val epoch | ended |\n|---|---|---|---|")
-    for run, epochs, best, ended in training_lengths(Path(args.out) / "runs"):
-        print(f"| {run} | {epochs} | {best} | {ended} |")
+    report = json.loads((out / "metrics.json").read_text())
+    print(f"\n{os.cpu_count()} CPU cores, torch threads {torch.get_num_threads()}; times of runs trained by this call")
+    print("| run | recipe | epochs run | best val epoch | ended | wall [s] | CPU [s] | wall/epoch [s] | load |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for run, recipe, epochs, best, ended in training_lengths(runs):
+        if run in timed:
+            wall, cpu, load = timed[run]
+            cells = (f"{wall:.0f}", f"{cpu:.0f}", f"{wall / epochs:.2f}", f"{load:.2f}")
+        else:
+            cells = ("-",) * 4
+        print(f"| {run} | {recipe} | {epochs} | {best} | {ended} | " + " | ".join(cells) + " |")
     print("\n| target | measured | met |\n|---|---|---|")
     for target, measured, met in check(report):
         print(f"| {target} | {measured} | {'yes' if met else 'NO'} |")
+    if args.ship:
+        ship(out, runs, args.ship)
+        print(f"\nshipped to {args.ship}")
 
 
 if __name__ == "__main__":

@@ -17,9 +17,9 @@ import numpy as np
 from saber_sim.data.io import read_dataset, read_meta
 from saber_sim.features import FrameTensors, frame_tensors
 from saber_sim.models import detector_class, detector_from_checkpoint, load_checkpoint
-from saber_sim.models.base import Detector
+from saber_sim.models.base import RUN_CHECKPOINT, Detector
 
-CHECKPOINT = "checkpoint.pt"
+CHECKPOINT = RUN_CHECKPOINT
 #: dataset meta fields a checkpoint must agree with to score a dataset
 COMPATIBLE = ("preset_name", "preset_version", "dt")
 

@@ -37,7 +37,7 @@ def available() -> list[str]:
 
 
 def load_detector(path) -> Detector:
-    """Rebuild a detector from a checkpoint written by :meth:`Detector.save`."""
+    """Rebuild a detector from a checkpoint written by :meth:`Detector.save` (a file, or a run folder)."""
     return detector_from_checkpoint(load_checkpoint(path))
 
 

@@ -34,6 +34,7 @@ from saber_sim.features import (
 )
 
 CHECKPOINT_FORMAT = "saber-sim-checkpoint-v1"
+RUN_CHECKPOINT = "checkpoint.pt"  #: a run folder's checkpoint file
 
 
 class Detector(ABC):
@@ -150,12 +151,15 @@ def save_checkpoint(ckpt: dict[str, Any], path: str | os.PathLike) -> None:
 
 
 def load_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
-    """Load a checkpoint safely (``weights_only=True``); a clear error for anything else."""
+    """Load a checkpoint file, or a run folder's :data:`RUN_CHECKPOINT`, safely (``weights_only=True``);
+    a clear error for anything else."""
     import pickle
 
     import torch
 
     path = Path(path)
+    if path.is_dir():
+        path = path / RUN_CHECKPOINT
     if not path.is_file():
         raise FileNotFoundError(f"no checkpoint at {path}")
     try:

@@ -1,0 +1,218 @@
+"""Training recipe levers for SABeR-VAE / SABeR-AE on ``maad``, each measured beside the paper recipe in one run.
+
+    python benchmarks/recipe.py [--data data/maad] [--model saber-vae] [--seeds 0] [--parts speed,contention,optim]
+                                [--warm-start pretrained/saber-vae-seed0] [--speed-epochs 3] [--compile]
+
+1. ``speed``: implementation levers, which leave the optimisation as it is. From trained weights
+   (``--warm-start``: denormals appear only once the weights have trained), ``--speed-epochs``
+   epochs of the paper recipe as it was (windows gathered per batch, denormals kept, batch 32,
+   one thread), then with precomputed windows, with denormals flushed, with the fast recipe's
+   batch size, with all torch threads, and (``--compile``) with ``torch.compile``.
+2. ``contention``: as many training processes at once as there are cores, first with one torch
+   thread each, then with all the cores' threads each: their epoch time against one process alone.
+3. ``optim``: optimisation levers from scratch, on the implementation of the fast recipe (precomputed
+   windows, denormals flushed, one thread): the paper recipe (early stopping), then its lr, batch
+   size, warm-up and cosine, gradient clipping, one lever more per row up to the fast recipe, and
+   two alternatives (AdamW with decoupled weight decay 0.01; batch 128 at twice the lr). Each row:
+   epochs run, best validation epoch, best validation loss, the first epoch whose validation loss
+   reaches the paper recipe's best, time per epoch, and the wall time to that epoch.
+
+Model selection is the normal validation split's loss throughout (the test split is never seen).
+Times: wall and process CPU seconds (the CPU time is what an idle machine's wall time would be
+with one thread); the 1-minute load average is printed with every row.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import subprocess
+import sys
+import time
+from typing import Any
+
+import torch
+
+from saber_sim.models import detector_class, load_checkpoint
+from saber_sim.training import checkpoint_path, load_splits, make_detector
+
+#: (row, TrainConfig overrides on the paper recipe) of the speed part; "threads" and "compile" are extra keys
+SPEED_ROWS: list[tuple[str, dict[str, Any]]] = [
+    ("paper recipe as published (gather per batch, denormals kept, batch 32, 1 thread)", {}),
+    ("+ precomputed windows", {"window_cache_mb": 512.0}),
+    ("+ denormals flushed", {"window_cache_mb": 512.0, "flush_denormal": True}),
+]
+
+
+def optim_rows(model: str) -> list[tuple[str, dict[str, Any]]]:
+    """(row, full TrainConfig overrides) of the optimisation part: the paper recipe, then one lever more per row."""
+    cls = detector_class(model)
+    paper, fast = cls.recipes()["paper"], cls.recipes()["fast"]
+    impl = {"window_cache_mb": 512.0, "flush_denormal": True}
+    budget = {"epochs": fast["epochs"], "patience": None}
+    ladder = {**paper, **impl}
+    rows = [("paper recipe (lr 5e-5, early stopping, 500 epochs at most)", {**ladder, "recipe": "paper"})]
+    for name, change in [
+        (f"lr {fast['lr']:g}, {fast['epochs']} epochs, constant", {"lr": fast["lr"], **budget}),
+        (f"+ batch {fast['batch_size']}", {"batch_size": fast["batch_size"]}),
+        (f"+ warm-up {fast['warmup_epochs']} epochs, cosine", {"warmup_epochs": fast["warmup_epochs"], "cosine": True}),
+        (f"+ gradient clipping at {fast['grad_clip']:g} (the fast recipe)", {"grad_clip": fast["grad_clip"]}),
+    ]:
+        ladder = {**ladder, **change}
+        rows.append((name, {**ladder, "recipe": "paper"}))
+    rows.append(("fast recipe, AdamW with weight decay 0.01", {**fast, "optimizer": "adamw", "weight_decay": 0.01}))
+    rows.append(
+        ("fast recipe, batch 128 at lr x2", {**fast, "batch_size": 2 * fast["batch_size"], "lr": 2 * fast["lr"]})
+    )
+    return rows
+
+
+def timed_fit(model: str, splits, train: dict[str, Any], seed: int, warm: dict | None = None, compiled: bool = False):
+    """Fit a fresh detector (warm-started from ``warm`` weights); ``(detector, [(wall, cpu) per epoch], compile s)``."""
+    threads = train.pop("threads", 1)
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        recipe = train.pop("recipe", "paper")
+        det = make_detector(model, seed=seed, progress=False, recipe=recipe, **train)
+        if warm is not None:
+            det.module.load_state_dict(warm)
+        compile_s = 0.0
+        if compiled:
+            det.loss = torch.compile(det.loss)
+        marks = [(time.perf_counter(), time.process_time())]
+        times = []
+
+        def tick(epoch, train_loss, val_loss):
+            now = (time.perf_counter(), time.process_time())
+            times.append((now[0] - marks[-1][0], now[1] - marks[-1][1]))
+            marks.append(now)
+
+        det.fit(splits["train"], splits["val"], on_epoch_end=tick)
+        if compiled:  # the first epoch holds the compilation; report it apart
+            compile_s = times[0][0] - min(t[0] for t in times[1:])
+            times = times[1:]
+        return det, times, compile_s
+    finally:
+        torch.set_num_threads(before)
+
+
+def mean_times(times: list[tuple[float, float]]) -> tuple[float, float]:
+    return sum(t[0] for t in times) / len(times), sum(t[1] for t in times) / len(times)
+
+
+def speed_part(args, splits, warm: dict) -> None:
+    cls = detector_class(args.model)
+    paper, fast = cls.recipes()["paper"], cls.recipes()["fast"]
+    base = {**paper, "epochs": args.speed_epochs, "patience": None, "window_cache_mb": 0.0}
+    rows = [(name, {**base, **change}) for name, change in SPEED_ROWS]
+    tuned = {**base, "window_cache_mb": 512.0, "flush_denormal": True, "batch_size": fast["batch_size"]}
+    rows.append((f"+ batch {fast['batch_size']} (the fast recipe's implementation)", tuned))
+    cores = len(os.sched_getaffinity(0))
+    if cores > 1:
+        rows.append((f"+ {cores} torch threads", {**tuned, "threads": cores}))
+    if args.compile:
+        rows.append(("+ torch.compile of the loss (1 thread)", {**tuned, "compile": True}))
+    print(f"\n## Speed levers: {args.speed_epochs} epochs from {args.warm_start}, {args.model}")
+    print("| implementation | wall s/epoch | CPU s/epoch | speed-up (CPU) | compile [s] | load |")
+    print("|---|---|---|---|---|---|")
+    reference = None
+    for name, train in rows:
+        compiled = train.pop("compile", False)
+        _, times, compile_s = timed_fit(args.model, splits, dict(train), args.seeds[0], warm, compiled)
+        wall, cpu = mean_times(times)
+        reference = reference or cpu
+        comp = f"{compile_s:.0f}" if compiled else "-"
+        print(f"| {name} | {wall:.2f} | {cpu:.2f} | {reference / cpu:.2f}x | {comp} | {os.getloadavg()[0]:.2f} |")
+
+
+def contention_part(args) -> None:
+    cores = len(os.sched_getaffinity(0))
+    print(f"\n## Contention: {cores} training processes at once (fast recipe, {args.speed_epochs} epochs each)")
+    print("| torch threads per process | processes | wall s/epoch (mean) | vs one process alone | load |")
+    print("|---|---|---|---|---|")
+    for threads in sorted({1, cores}):
+        alone = _epoch_times(args, threads, 1)[0]
+        together = _epoch_times(args, threads, cores)
+        mean = sum(together) / len(together)
+        print(f"| {threads} | 1 | {alone:.2f} | 1.00x | {os.getloadavg()[0]:.2f} |")
+        print(f"| {threads} | {cores} | {mean:.2f} | {mean / alone:.2f}x | {os.getloadavg()[0]:.2f} |")
+
+
+def _epoch_times(args, threads: int, processes: int) -> list[float]:
+    """Mean wall s/epoch of each of ``processes`` concurrent children timing the fast recipe with ``threads``."""
+    cmd = [sys.executable, __file__, "--child", str(threads), "--data", args.data, "--model", args.model]
+    cmd += ["--speed-epochs", str(args.speed_epochs), "--warm-start", args.warm_start]
+    env = {**os.environ, "OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads)}
+    children = [subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True, env=env) for _ in range(processes)]
+    out = [json.loads(c.communicate()[0].strip().splitlines()[-1]) for c in children]
+    if any(c.returncode for c in children):
+        raise SystemExit("a contention child failed")
+    return [o["wall"] for o in out]
+
+
+def child(args, splits, warm: dict) -> None:
+    cls = detector_class(args.model)
+    train = {**cls.recipes()["fast"], "epochs": args.speed_epochs, "threads": args.child, "recipe": "fast"}
+    _, times, _ = timed_fit(args.model, splits, train, args.seeds[0], warm)
+    print(json.dumps({"wall": mean_times(times)[0]}))
+
+
+def optim_part(args, splits) -> None:
+    rows = optim_rows(args.model)
+    print(f"\n## Optimisation levers from scratch, {args.model}, seeds {args.seeds}")
+    print("(reaches paper best: the first epoch whose validation loss is at most the paper recipe's best, same seed)")
+    print(
+        "| recipe | seed | epochs run | best epoch | best val loss | reaches paper best at | wall s/epoch "
+        "| CPU s/epoch | wall to paper best [s] | load |\n|---|---|---|---|---|---|---|---|---|---|"
+    )
+    for seed in args.seeds:
+        target = None
+        for name, train in rows:
+            det, times, _ = timed_fit(args.model, splits, dict(train), seed)
+            val = [math.inf if v is None else v for _, v in det.history]
+            best = min(range(len(val)), key=val.__getitem__)
+            target = val[best] if target is None else target
+            reach = next((e for e, v in enumerate(val) if v <= target), None)
+            wall, cpu = mean_times(times)
+            to_target = "-" if reach is None else f"{sum(t[0] for t in times[: reach + 1]):.0f}"
+            print(
+                f"| {name} | {seed} | {len(val)} | {best + 1} | {val[best]:.4f} | "
+                f"{'-' if reach is None else reach + 1} | {wall:.2f} | {cpu:.2f} | {to_target} | "
+                f"{os.getloadavg()[0]:.2f} |",
+                flush=True,
+            )
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--data", default="data/maad")
+    ap.add_argument("--model", default="saber-vae", choices=("saber-vae", "saber-ae"))
+    ap.add_argument("--seeds", type=lambda s: [int(x) for x in s.split(",")], default=[0], help="comma-separated")
+    ap.add_argument("--parts", default="speed,contention,optim", help="comma-separated: speed, contention, optim")
+    ap.add_argument("--warm-start", help="trained run whose weights the speed parts start from (default: pretrained)")
+    ap.add_argument("--speed-epochs", type=int, default=3)
+    ap.add_argument("--compile", action="store_true", help="also time torch.compile (its compilation takes minutes)")
+    ap.add_argument("--child", type=int, help=argparse.SUPPRESS)  # internal: one contention process, N threads
+    args = ap.parse_args()
+    args.warm_start = args.warm_start or f"pretrained/{args.model}-seed{args.seeds[0]}"
+    splits = load_splits(args.data)
+    parts = {p.strip() for p in args.parts.split(",")}
+    warm = None
+    if args.child is not None or parts & {"speed", "contention"}:
+        warm = load_checkpoint(checkpoint_path(args.warm_start))["state"]["state_dict"]
+    if args.child is not None:
+        return child(args, splits, warm)
+    print(f"{os.cpu_count()} CPU cores ({len(os.sched_getaffinity(0))} usable), torch {torch.__version__}")
+    if "speed" in parts:
+        speed_part(args, splits, warm)
+    if "contention" in parts:
+        contention_part(args)
+    if "optim" in parts:
+        optim_part(args, splits)
+
+
+if __name__ == "__main__":
+    main()

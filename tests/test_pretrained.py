@@ -1,0 +1,89 @@
+"""The shipped runs in ``pretrained/``: they load, match the frozen preset, reproduce their recorded test AUROC
+from a regenerated dataset, and the stress and closed-loop commands take their folders as they are."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+from saber_sim.cli import main
+from saber_sim.data.generator import generate
+from saber_sim.data.io import read_dataset, read_meta
+from saber_sim.data.presets import get_preset
+from saber_sim.features import WINDOW, frame_tensors
+from saber_sim.metrics import frame_table, run_metrics
+from saber_sim.models import detector_from_checkpoint, load_detector
+from saber_sim.scoring import score_frames
+from saber_sim.training import check_compatible, load_finished_run
+
+PRETRAINED = Path(__file__).resolve().parents[1] / "pretrained"
+RUNS = sorted(p.parent for p in PRETRAINED.glob("*/checkpoint.pt"))
+REPORT = json.loads((PRETRAINED / "metrics.json").read_text())
+
+
+def test_every_model_and_seed_is_shipped_with_its_recorded_metrics():
+    names = {run.name for run in RUNS}
+    assert names == {f"{m}-seed{s}" for m in ("saber-vae", "saber-ae") for s in range(5)}
+    recorded = {(r["model"], r["seed"]) for r in REPORT["runs"]}
+    assert {(m, s) for m in ("saber-vae", "saber-ae") for s in range(5)} <= recorded
+
+
+@pytest.mark.parametrize("run", RUNS, ids=lambda p: p.name)
+def test_shipped_run_loads_as_a_finished_fast_recipe_run_of_the_frozen_preset(run):
+    path, ckpt = load_finished_run(run)
+    assert ckpt["complete"] and ckpt["config"]["train"]["recipe"] == "fast"
+    assert ckpt["dataset"]["preset"] == "maad-v2" and ckpt["dataset"]["seed"] == 0
+    assert ckpt["dataset"]["content_hash"] == REPORT["dataset"]["content_hash"]
+    assert path.stat().st_size < 1_000_000
+    detector_from_checkpoint(ckpt)
+
+
+@pytest.fixture(scope="module")
+def maad(tmp_path_factory) -> Path:
+    """The frozen preset the shipped runs were trained on, regenerated (deterministic)."""
+    out = tmp_path_factory.mktemp("data") / "maad"
+    generate(get_preset("maad-v2"), seed=0, out=out, progress=False)
+    return out
+
+
+def test_a_regenerated_preset_reproduces_a_shipped_runs_test_auroc(maad):
+    meta = read_meta(maad)
+    assert meta["content_hash"] == REPORT["dataset"]["content_hash"]
+    path, ckpt = load_finished_run(PRETRAINED / "saber-vae-seed0")
+    check_compatible(ckpt, meta, path)
+    test = read_dataset(maad, ("test",))["test"]
+    frames, _ = score_frames(detector_from_checkpoint(ckpt), frame_tensors(test, float(meta["dt"])))
+    measured = run_metrics(frame_table(test), frames.assign(model="saber-vae", seed=0))["overall"].iloc[0]
+    recorded = pd.DataFrame(REPORT["runs"]).set_index(["model", "seed"]).loc[("saber-vae", 0)]
+    for metric in ("auroc", "aupr_abnormal"):
+        assert measured[metric] == pytest.approx(recorded[metric], abs=1e-6)
+
+
+def test_stress_and_closed_loop_take_a_shipped_run_folder(tmp_path, capsys):
+    run = str(PRETRAINED / "saber-vae-seed0")
+    stress = ["stress", "--checkpoint", run, "--anomaly", "policies.extra_anomalies:SuddenBraking"]
+    assert main([*stress, "--episodes", "1", "--normal-episodes", "1", "--no-progress"]) == 0
+    assert "| saber-vae |" in capsys.readouterr().out
+    closed = ["closed-loop", "--checkpoint", run, "--behaviours", "wrong_way", "--episodes", "1"]
+    assert main([*closed, "--normal-episodes", "1", "--out", str(tmp_path / "cl")]) == 0
+    assert (tmp_path / "cl" / "closed_loop.json").is_file()
+
+
+def test_the_online_wrapper_scores_with_a_shipped_run_folder():
+    import gymnasium as gym
+
+    import envs  # noqa: F401  (registers saber/DividedHighway-v0)
+    from saber_sim.online import AnomalyScoreWrapper
+
+    env = AnomalyScoreWrapper(
+        gym.make("saber/DividedHighway-v0", config={"ego": "agent", "background_vehicles": 8}),
+        load_detector(PRETRAINED / "saber-vae-seed0"),
+    )
+    env.reset(seed=0)
+    scores = [env.step(1)[4]["anomaly_score"] for _ in range(WINDOW + 2)]
+    assert scores[-1] > 0.0 and all(math.isfinite(s) for s in scores)
+    env.close()
