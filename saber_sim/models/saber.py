@@ -421,11 +421,12 @@ class SaberStepScorer:
         return np.where(batch.vehicle_mask[0], err, np.nan)
 
 
-#: the fast recipe (see ``benchmarks/recipe.py``): the paper's loss and architecture, trained with a 20x larger
-#: peak lr after a short warm-up and a cosine decay over a fixed budget, gradient clipping, larger batches,
-#: precomputed windows and denormals flushed; the best validation epoch is kept, as in the paper recipe
+#: the fast recipe (measured lever by lever in ``benchmarks/recipe.py``): the paper's architecture and loss,
+#: trained with a 20x larger peak lr (Adam 1e-3) after a 2-epoch warm-up, a cosine decay over a fixed 40
+#: epochs, gradient clipping, 64 windows per batch, precomputed windows and denormals flushed; the epoch of
+#: the lowest loss on the normal validation split is kept, as in the paper recipe
 FAST_RECIPE = {
-    "epochs": 60,
+    "epochs": 40,
     "lr": 1e-3,
     "batch_size": 64,
     "warmup_epochs": 2,

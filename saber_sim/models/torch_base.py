@@ -11,7 +11,8 @@ scoring, checkpoints) lives here::
     class My(TorchDetector):
         name = "my"
         Config = MyConfig
-        train_defaults = {"lr": 1e-3, "batch_size": 64}   # the paper's values for this model
+        train_defaults = {"lr": 1e-3, "batch_size": 64}   # the paper's values for this model ("paper")
+        extra_recipes = {"fast": {"lr": 1e-2, "cosine": True}}   # optional further named recipes
 
         def build(self) -> nn.Module: ...                 # from self.config
         def loss(self, module, x: WindowTensors) -> Tensor: ...    # scalar
@@ -21,16 +22,23 @@ scoring, checkpoints) lives here::
 validation loss, so stochastic parts (sampling, dropout) should follow ``module.training``.
 ``errors`` runs in eval mode under ``no_grad``; absent vehicles are set to NaN afterwards.
 
-Training windows are gathered batch by batch from the frames (memory stays O(batch) however
-many vehicles a scene has). A checkpoint holds ``config_dict()`` (model and train configs as
+Training and validation windows are precomputed once per fit as tensors on the device when they
+fit in ``TrainConfig.window_cache_mb`` (a batch is then an index into them, no per-batch gather);
+otherwise they are gathered batch by batch from the frames (memory stays O(batch) however many
+vehicles a scene has). A checkpoint holds ``config_dict()`` (model and train configs as
 plain dicts) and ``state()`` (the module's weights on CPU); both load with
 ``torch.load(weights_only=True)``. For resumable training, pass ``on_epoch_end`` to
 :meth:`TorchDetector.fit` and save :meth:`TorchDetector.training_state` from it (for instance
 ``det.save(path, training=det.training_state())``); ``fit(..., resume=that_dict)`` continues
 from the next epoch with the same optimiser, learning-rate schedule, RNG and early-stopping state.
 
-The optimiser is Adam by default (the paper's Appendix A) or SGD (``TrainConfig.optimizer``), with
-an optional StepLR schedule (``lr_step``, ``lr_gamma``) stepped once per epoch.
+The optimiser is Adam by default (the paper's Appendix A), AdamW or SGD (``TrainConfig.optimizer``),
+with an optional schedule stepped once per epoch: StepLR (``lr_step``, ``lr_gamma``), or a linear
+warm-up (``warmup_epochs``) and a cosine decay (``cosine``); optional gradient clipping
+(``grad_clip``) and denormal flushing (``flush_denormal``: trained weights produce denormal floats,
+which slow CPU arithmetic several-fold). A model's named recipes (:meth:`TorchDetector.recipes`:
+"paper", the published settings in ``train_defaults``, and any ``extra_recipes``) are sets of
+TrainConfig overrides; ``TrainConfig.recipe`` records which one a run started from.
 """
 
 from __future__ import annotations
