@@ -62,10 +62,11 @@ def optim_rows(model: str) -> list[tuple[str, dict[str, Any]]]:
     ]:
         ladder = {**ladder, **change}
         rows.append((name, {**ladder, "recipe": "paper"}))
-    rows.append(("fast recipe, AdamW with weight decay 0.01", {**fast, "optimizer": "adamw", "weight_decay": 0.01}))
-    rows.append(
-        ("fast recipe, batch 128 at lr x2", {**fast, "batch_size": 2 * fast["batch_size"], "lr": 2 * fast["lr"]})
-    )
+    alternatives = [
+        ("fast recipe, AdamW with weight decay 0.01", {"optimizer": "adamw", "weight_decay": 0.01}),
+        ("fast recipe, batch 128 at lr x2", {"batch_size": 2 * fast["batch_size"], "lr": 2 * fast["lr"]}),
+    ]
+    rows += [(name, {**fast, **change, "recipe": "fast"}) for name, change in alternatives]
     return rows
 
 

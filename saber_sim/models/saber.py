@@ -423,12 +423,12 @@ class SaberStepScorer:
 
 #: the fast recipe (measured lever by lever in ``benchmarks/recipe.py``): the paper's architecture and loss,
 #: trained with a 20x larger peak lr (Adam 1e-3) after a 2-epoch warm-up, a cosine decay over a fixed 40
-#: epochs, gradient clipping, 64 windows per batch, precomputed windows and denormals flushed; the epoch of
+#: epochs, gradient clipping, 32 windows per batch, precomputed windows and denormals flushed; the epoch of
 #: the lowest loss on the normal validation split is kept, as in the paper recipe
 FAST_RECIPE = {
     "epochs": 40,
     "lr": 1e-3,
-    "batch_size": 64,
+    "batch_size": 32,
     "warmup_epochs": 2,
     "cosine": True,
     "grad_clip": 1.0,
