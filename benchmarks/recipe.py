@@ -5,19 +5,23 @@
 
 1. ``speed``: implementation levers, which leave the optimisation as it is. From trained weights
    (``--warm-start``: denormals appear only once the weights have trained), ``--speed-epochs``
-   epochs of the paper recipe as it was (windows gathered per batch, denormals kept, batch 32,
-   one thread), then with precomputed windows, with denormals flushed, with the fast recipe's
-   batch size, with all torch threads, and (``--compile``) with ``torch.compile``.
+   epochs of the paper recipe as it was (windows gathered per batch, denormals kept, the paper's
+   batch size, one thread), then with precomputed windows, with denormals flushed, with the fast
+   recipe's batch size (where it differs), with all torch threads, and (``--compile``) with
+   ``torch.compile``.
 2. ``contention``: as many training processes at once as there are cores, first with one torch
    thread each, then with all the cores' threads each: their epoch time against one process alone.
 3. ``optim``: optimisation levers from scratch, on the implementation of the fast recipe (precomputed
    windows, denormals flushed, one thread): the paper recipe (early stopping), then its lr, batch
    size, warm-up and cosine, gradient clipping, one lever more per row up to the fast recipe, and
-   two alternatives (AdamW with decoupled weight decay 0.01; batch 128 at twice the lr). Each row:
-   epochs run, best validation epoch, best validation loss, the first epoch whose validation loss
-   reaches the paper recipe's best, time per epoch, and the wall time to that epoch.
+   alternatives (AdamW with decoupled weight decay 0.01; twice the batch; four times the batch at
+   twice the lr). Each row: epochs run, best validation epoch, best validation loss, the first
+   epoch whose validation loss reaches the paper recipe's best, time per epoch, the wall time to
+   that epoch, and what the kept weights detect: their one-step prediction error on the normal
+   validation split, and the test split's overall and wrong-way AUROC.
 
-Model selection is the normal validation split's loss throughout (the test split is never seen).
+Model selection is the normal validation split's loss throughout; the test metrics are printed,
+never used to choose an epoch or a row.
 Times: wall and process CPU seconds (the CPU time is what an idle machine's wall time would be
 with one thread); the 1-minute load average is printed with every row.
 """
@@ -33,14 +37,18 @@ import sys
 import time
 from typing import Any
 
+import numpy as np
 import torch
 
+from saber_sim.data.io import read_dataset
+from saber_sim.metrics import frame_table, run_metrics
 from saber_sim.models import detector_class, load_checkpoint
+from saber_sim.scoring import score_frames
 from saber_sim.training import checkpoint_path, load_splits, make_detector
 
 #: (row, TrainConfig overrides on the paper recipe) of the speed part; "threads" and "compile" are extra keys
 SPEED_ROWS: list[tuple[str, dict[str, Any]]] = [
-    ("paper recipe as published (gather per batch, denormals kept, batch 32, 1 thread)", {}),
+    ("paper recipe as published (gather per batch, denormals kept, the paper's batch, 1 thread)", {}),
     ("+ precomputed windows", {"window_cache_mb": 512.0}),
     ("+ denormals flushed", {"window_cache_mb": 512.0, "flush_denormal": True}),
 ]
@@ -60,11 +68,14 @@ def optim_rows(model: str) -> list[tuple[str, dict[str, Any]]]:
         (f"+ warm-up {fast['warmup_epochs']} epochs, cosine", {"warmup_epochs": fast["warmup_epochs"], "cosine": True}),
         (f"+ gradient clipping at {fast['grad_clip']:g} (the fast recipe)", {"grad_clip": fast["grad_clip"]}),
     ]:
+        if all(ladder.get(k) == v for k, v in change.items()):
+            continue  # the paper recipe has it already
         ladder = {**ladder, **change}
         rows.append((name, {**ladder, "recipe": "paper"}))
     alternatives = [
         ("fast recipe, AdamW with weight decay 0.01", {"optimizer": "adamw", "weight_decay": 0.01}),
-        ("fast recipe, batch 128 at lr x2", {"batch_size": 2 * fast["batch_size"], "lr": 2 * fast["lr"]}),
+        ("fast recipe, batch x2", {"batch_size": 2 * fast["batch_size"]}),
+        ("fast recipe, batch x4 at lr x2", {"batch_size": 4 * fast["batch_size"], "lr": 2 * fast["lr"]}),
     ]
     rows += [(name, {**fast, **change, "recipe": "fast"}) for name, change in alternatives]
     return rows
@@ -110,7 +121,8 @@ def speed_part(args, splits, warm: dict) -> None:
     base = {**paper, "epochs": args.speed_epochs, "patience": None, "window_cache_mb": 0.0}
     rows = [(name, {**base, **change}) for name, change in SPEED_ROWS]
     tuned = {**base, "window_cache_mb": 512.0, "flush_denormal": True, "batch_size": fast["batch_size"]}
-    rows.append((f"+ batch {fast['batch_size']} (the fast recipe's implementation)", tuned))
+    if fast["batch_size"] != paper["batch_size"]:
+        rows.append((f"+ batch {fast['batch_size']} (the fast recipe's)", tuned))
     cores = len(os.sched_getaffinity(0))
     if cores > 1:
         rows.append((f"+ {cores} torch threads", {**tuned, "threads": cores}))
@@ -119,6 +131,7 @@ def speed_part(args, splits, warm: dict) -> None:
     print(f"\n## Speed levers: {args.speed_epochs} epochs from {args.warm_start}, {args.model}")
     print("| implementation | wall s/epoch | CPU s/epoch | speed-up (CPU) | compile [s] | load |")
     print("|---|---|---|---|---|---|")
+    timed_fit(args.model, splits, {**base, "epochs": 1}, args.seeds[0], warm)  # untimed: one-time start-up costs
     reference = None
     for name, train in rows:
         compiled = train.pop("compile", False)
@@ -164,11 +177,16 @@ def child(args, splits, warm: dict) -> None:
 def optim_part(args, splits) -> None:
     rows = optim_rows(args.model)
     print(f"\n## Optimisation levers from scratch, {args.model}, seeds {args.seeds}")
-    print("(reaches paper best: the first epoch whose validation loss is at most the paper recipe's best, same seed)")
     print(
-        "| recipe | seed | epochs run | best epoch | best val loss | reaches paper best at | wall s/epoch "
-        "| CPU s/epoch | wall to paper best [s] | load |\n|---|---|---|---|---|---|---|---|---|---|"
+        "(paper best at: the first epoch whose validation loss is at most the paper recipe's best, same seed; "
+        "val pred [m]: the kept weights' mean one-step prediction error on the normal validation split; "
+        "test AUROC and wrong-way AUROC of the kept weights, reported only, never used to choose)"
     )
+    print(
+        "| recipe | seed | epochs run | best epoch | best val loss | paper best at | wall s/epoch | CPU s/epoch "
+        "| wall to paper best [s] | val pred [m] | test AUROC | wrong-way AUROC | load |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for seed in args.seeds:
         target = None
         for name, train in rows:
@@ -179,12 +197,23 @@ def optim_part(args, splits) -> None:
             reach = next((e for e, v in enumerate(val) if v <= target), None)
             wall, cpu = mean_times(times)
             to_target = "-" if reach is None else f"{sum(t[0] for t in times[: reach + 1]):.0f}"
+            val_pred = float(np.nanmean(det.score_vehicles(splits["val"])))
+            auroc, wrong_way = test_quality(det, args.data, splits["test"])
             print(
                 f"| {name} | {seed} | {len(val)} | {best + 1} | {val[best]:.4f} | "
-                f"{'-' if reach is None else reach + 1} | {wall:.2f} | {cpu:.2f} | {to_target} | "
-                f"{os.getloadavg()[0]:.2f} |",
+                f"{'-' if reach is None else reach + 1} | {wall:.2f} | {cpu:.2f} | {to_target} | {val_pred:.3f} | "
+                f"{100 * auroc:.1f} | {100 * wrong_way:.1f} | {os.getloadavg()[0]:.2f} |",
                 flush=True,
             )
+
+
+def test_quality(det, data: str, test) -> tuple[float, float]:
+    """Overall and wrong-way test AUROC of a trained detector (MAAD's protocol)."""
+    frames, _ = score_frames(det, test)
+    labels = frame_table(read_dataset(data, ("test",))["test"])
+    result = run_metrics(labels, frames.assign(model=det.name, seed=0))
+    per_class = result["class"].set_index("group")["auroc"]
+    return float(result["overall"]["auroc"].iloc[0]), float(per_class.get("wrong_way", np.nan))
 
 
 def main() -> None:
@@ -199,7 +228,7 @@ def main() -> None:
     ap.add_argument("--child", type=int, help=argparse.SUPPRESS)  # internal: one contention process, N threads
     args = ap.parse_args()
     args.warm_start = args.warm_start or f"pretrained/{args.model}-seed{args.seeds[0]}"
-    splits = load_splits(args.data)
+    splits = load_splits(args.data, ("train", "val", "test"))
     parts = {p.strip() for p in args.parts.split(",")}
     warm = None
     if args.child is not None or parts & {"speed", "contention"}:

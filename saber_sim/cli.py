@@ -90,12 +90,27 @@ def cmd_render(args) -> int:
     return 0
 
 
-def _add_recipe(p) -> None:
+def _add_training_options(p) -> None:
     p.add_argument(
         "--recipe",
         choices=("fast", "paper"),
         help="training recipe: fast, or paper (Appendix A's, to reproduce it); default: the model's, fast if any",
     )
+    p.add_argument(
+        "--threads",
+        type=int,
+        default=1,
+        help="torch CPU threads (default 1: the small models gain little from more, and lose much when "
+        "other processes share the cores)",
+    )
+
+
+def _set_threads(threads: int) -> None:
+    import torch
+
+    if threads < 1:
+        raise ValueError(f"--threads must be >= 1, got {threads}")
+    torch.set_num_threads(threads)
 
 
 def _add_train(sub) -> None:
@@ -106,7 +121,7 @@ def _add_train(sub) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--epochs", type=int, help="maximum epochs (default: the model's; early stopping on val)")
     p.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N")
-    _add_recipe(p)
+    _add_training_options(p)
     p.add_argument("--resume", action="store_true", help="continue an interrupted run in --out")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_train)
@@ -114,6 +129,8 @@ def _add_train(sub) -> None:
 
 def cmd_train(args) -> int:
     from saber_sim.training import train_run
+
+    _set_threads(args.threads)
 
     path = train_run(
         args.model,
@@ -143,7 +160,7 @@ def _add_evaluate(sub) -> None:
     p.add_argument("--models", help=f"train these first (comma-separated; from {', '.join(available())})")
     p.add_argument("--seeds", type=int, default=1, help="with --models: train seeds 0..K-1 of each model")
     p.add_argument("--epochs", type=int, help="with --models: maximum epochs")
-    _add_recipe(p)
+    _add_training_options(p)
     p.add_argument("--device", default="cpu")
     p.add_argument(
         "--episodes", type=int, nargs="*", help="test episodes to plot (default: normal, off-road, wrong-way)"
@@ -159,6 +176,7 @@ def cmd_evaluate(args) -> int:
     from saber_sim.paper import headline, table1_with_paper, table3_with_paper
     from saber_sim.training import train_run
 
+    _set_threads(args.threads)
     runs = list(args.runs)
     if args.models:
         if args.seeds < 1:

@@ -133,3 +133,19 @@ def test_gradient_clipping_bounds_every_step(splits):
         moved[clip] = math.sqrt(sum(float(((after[k] - v) ** 2).sum()) for k, v in before.items()))
     bound = steps * 0.1 * 1e-3
     assert 0 < moved[1e-3] <= bound * (1 + 1e-4) < moved[None]
+
+
+def test_threads_option_sets_torch_threads_and_rejects_zero(tiny_dataset, tmp_path, capsys):
+    before = torch.get_num_threads()
+    try:
+        code, err = _train(
+            capsys, "--model", "cvm", "--data", str(tiny_dataset), "--out", str(tmp_path / "a"), "--threads", "2"
+        )
+        assert code == 0, err
+        assert torch.get_num_threads() == 2
+        code, err = _train(
+            capsys, "--model", "cvm", "--data", str(tiny_dataset), "--out", str(tmp_path / "b"), "--threads", "0"
+        )
+        assert code == 2 and "--threads must be >= 1" in err
+    finally:
+        torch.set_num_threads(before)
