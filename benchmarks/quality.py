@@ -1,7 +1,8 @@
 """Quality targets on the frozen ``maad`` preset: train seeds 0-4, evaluate, check; optionally ship the runs.
 
     python benchmarks/quality.py [--data data/maad] [--out out/quality] [--recipe fast|paper] [--epochs N]
-                                 [--models saber-vae,saber-ae,stgae-kde,cvm] [--seeds 5] [--ship pretrained]
+                                 [--models saber-vae,saber-ae,stgae-kde,cvm] [--seeds 5] [--threads 1]
+                                 [--ship pretrained]
 
 Trains (or resumes / reuses) every run ``OUT/runs/MODEL-seedK`` with each model's ``--recipe``
 (default: its own, fast where it has one) and ``--epochs`` (default: the recipe's), evaluates
@@ -139,8 +140,10 @@ def main() -> None:
     ap.add_argument("--recipe", choices=("fast", "paper"), help="training recipe (default: each model's own)")
     ap.add_argument("--epochs", type=int, help="maximum epochs (default: the recipe's)")
     ap.add_argument("--device", default="cpu")
+    ap.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
     ap.add_argument("--ship", type=Path, help="copy the trained runs and the evaluation summary to this folder")
     args = ap.parse_args()
+    torch.set_num_threads(args.threads)
     out, runs = Path(args.out), Path(args.out) / "runs"
     timed = train_all(args, runs)
     evaluated = [str(p) for m in args.models.split(",") for p in sorted(runs.glob(f"{m.strip()}-seed*"))]
