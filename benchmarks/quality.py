@@ -74,8 +74,8 @@ def check(report: dict) -> list[tuple[str, str, bool]]:
     return rows
 
 
-def training_lengths(runs: Path) -> list[tuple[str, str, int, int, str]]:
-    """(run, recipe, epochs run, best validation epoch counted from 1, how it ended) per trained run in ``runs``."""
+def training_lengths(runs: Path) -> list[tuple[str, str, int, int, str, str]]:
+    """(run, recipe, epochs run, best validation epoch counted from 1, weights kept, how it ended) per trained run."""
     rows = []
     for path in sorted(runs.glob(f"*/{CHECKPOINT}")):
         ckpt = load_checkpoint(path)
@@ -89,7 +89,8 @@ def training_lengths(runs: Path) -> list[tuple[str, str, int, int, str]]:
             ended = f"diverged in epoch {len(history)}"
         else:
             ended = "early stop" if len(history) < train["epochs"] else "all epochs"
-        rows.append((path.parent.name, train.get("recipe", "paper"), len(history), best, ended))
+        kept = "last" if train.get("keep") == "last" and not ended.startswith("diverged") else "best"
+        rows.append((path.parent.name, train.get("recipe", "paper"), len(history), best, kept, ended))
     return rows
 
 
@@ -152,15 +153,15 @@ def main() -> None:
         raise SystemExit(code)
     report = json.loads((out / "metrics.json").read_text())
     print(f"\n{os.cpu_count()} CPU cores, torch threads {torch.get_num_threads()}; times of runs trained by this call")
-    print("| run | recipe | epochs run | best val epoch | ended | wall [s] | CPU [s] | wall/epoch [s] | load |")
-    print("|---|---|---|---|---|---|---|---|---|")
-    for run, recipe, epochs, best, ended in training_lengths(runs):
+    print("| run | recipe | epochs run | best val epoch | kept | ended | wall [s] | CPU [s] | wall/epoch [s] | load |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for run, recipe, epochs, best, kept, ended in training_lengths(runs):
         if run in timed:
             wall, cpu, load = timed[run]
             cells = (f"{wall:.0f}", f"{cpu:.0f}", f"{wall / epochs:.2f}", f"{load:.2f}")
         else:
             cells = ("-",) * 4
-        print(f"| {run} | {recipe} | {epochs} | {best} | {ended} | " + " | ".join(cells) + " |")
+        print(f"| {run} | {recipe} | {epochs} | {best} | {kept} | {ended} | " + " | ".join(cells) + " |")
     print("\n| target | measured | met |\n|---|---|---|")
     for target, measured, met in check(report):
         print(f"| {target} | {measured} | {'yes' if met else 'NO'} |")

@@ -194,7 +194,7 @@ def test_one_optimiser_step_lowers_the_loss(name):
 
 def test_fit_sets_threshold_calls_hook_and_keeps_best_weights():
     train, val = _frames(seed=0), _frames(n_episodes=2, seed=1)
-    det, calls = _tiny("saber-vae"), []
+    det, calls = _tiny("saber-vae", keep="best"), []
 
     def hook(epoch, train_loss, val_loss):
         calls.append(epoch)

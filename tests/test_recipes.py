@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import math
 from pathlib import Path
 
@@ -149,3 +150,16 @@ def test_threads_option_sets_torch_threads_and_rejects_zero(tiny_dataset, tmp_pa
         assert code == 2 and "--threads must be >= 1" in err
     finally:
         torch.set_num_threads(before)
+
+
+@pytest.mark.parametrize("keep", ["best", "last"])
+def test_fit_keeps_the_best_or_the_last_epochs_weights(keep, splits):
+    cls = detector_class("saber-vae")
+    train = {"epochs": 3, "batch_size": 16, "patience": None, "progress": False, "keep": keep}
+    det = cls(cls.Config(**TINY_NET), train=train)
+    seen = []
+    det.fit(splits["train"], splits["val"], on_epoch_end=lambda *_: seen.append(copy.deepcopy(det.module.state_dict())))
+    val = [v for _, v in det.history]
+    expected = seen[-1] if keep == "last" else seen[val.index(min(val))]
+    for k, v in det.module.state_dict().items():
+        torch.testing.assert_close(v, expected[k], rtol=0, atol=0)

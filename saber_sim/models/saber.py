@@ -423,8 +423,9 @@ class SaberStepScorer:
 
 #: the fast recipe (measured lever by lever in ``benchmarks/recipe.py``): the paper's architecture and loss,
 #: trained with a 20x larger peak lr (Adam 1e-3) after a 2-epoch warm-up, a cosine decay over a fixed 40
-#: epochs, gradient clipping, 32 windows per batch, precomputed windows and denormals flushed; the epoch of
-#: the lowest loss on the normal validation split is kept, as in the paper recipe
+#: epochs, gradient clipping, 32 windows per batch, precomputed windows and denormals flushed. It keeps the
+#: last epoch's weights: at this lr, the epoch of the lowest validation loss can be a passing state that
+#: reconstructs better and predicts (and so detects) worse than where the annealed schedule ends
 FAST_RECIPE = {
     "epochs": 40,
     "lr": 1e-3,
@@ -433,6 +434,7 @@ FAST_RECIPE = {
     "cosine": True,
     "grad_clip": 1.0,
     "patience": None,
+    "keep": "last",
     "flush_denormal": True,
 }
 

@@ -62,6 +62,7 @@ from saber_sim.models.base import Detector
 #: ``on_epoch_end(epoch, train_loss, val_loss)``; epoch counts from 0, val_loss is None without val
 EpochCallback = Callable[[int, float, float | None], None]
 OPTIMIZERS = ("adam", "adamw", "sgd")
+KEEP = ("best", "last")
 
 
 @dataclass
@@ -96,6 +97,9 @@ class TrainConfig:
     grad_clip: float | None = None  #: clip the global gradient L2 norm to this before each step (None: off)
     #: stop after this many epochs without a better validation loss (None: run all epochs)
     patience: int | None = 50
+    #: weights kept after training: "best" (the epoch of the lowest validation loss, as early stopping keeps)
+    #: or "last" (the final epoch's, for a schedule that anneals the lr; "best" after a divergence)
+    keep: str = "best"
     seed: int = 0
     device: str = "cpu"  #: "cpu", "cuda" or "cuda:<i>"
     num_threads: int | None = None  #: torch CPU threads, process-wide, set on construction (None: keep)
@@ -124,6 +128,8 @@ class TrainConfig:
             raise ValueError("lr_step (StepLR) excludes cosine and warmup_epochs: choose one schedule")
         if self.grad_clip is not None and self.grad_clip <= 0:
             raise ValueError(f"grad_clip must be > 0 or None, got {self.grad_clip}")
+        if self.keep not in KEEP:
+            raise ValueError(f"keep must be one of {KEEP}, got {self.keep!r}")
         if self.window_cache_mb < 0:
             raise ValueError(f"window_cache_mb must be >= 0, got {self.window_cache_mb}")
 
@@ -330,10 +336,11 @@ class TorchDetector(Detector):
             if val is not None:
                 self._sources.append(self._source(val, window_starts(val, self.window), cfg.window_cache_mb))
             try:
-                self._run_epochs(prog, train, val, starts, on_epoch_end)
+                finished = self._run_epochs(prog, train, val, starts, on_epoch_end)
             finally:
                 self._sources = []
-        self.module.load_state_dict(prog.best_state)
+        if not (finished and cfg.keep == "last"):
+            self.module.load_state_dict(prog.best_state)
 
     def _run_epochs(
         self,
@@ -342,7 +349,8 @@ class TorchDetector(Detector):
         val: FrameTensors | None,
         starts: np.ndarray,
         on_epoch_end: EpochCallback | None,
-    ) -> None:
+    ) -> bool:
+        """The epochs left; False if the training loss went non-finite."""
         cfg, opt, shuffle = self.train_config, prog.optimizer, prog.shuffle
         last = prog.epoch if self._patience_spent(prog) else cfg.epochs
         bar = tqdm(
@@ -358,7 +366,8 @@ class TorchDetector(Detector):
                     RuntimeWarning,
                     stacklevel=2,
                 )
-                break
+                bar.close()
+                return False
             if prog.scheduler is not None:
                 prog.scheduler.step()
             val_loss = self.validation_loss(val) if val is not None else None
@@ -375,6 +384,7 @@ class TorchDetector(Detector):
             if self._patience_spent(prog):
                 break
         bar.close()
+        return True
 
     def _patience_spent(self, prog: _Progress) -> bool:
         return self.train_config.patience is not None and prog.bad_epochs >= self.train_config.patience
