@@ -13,7 +13,8 @@
    thread each, then with all the cores' threads each: their epoch time against one process alone.
 3. ``optim``: optimisation levers from scratch, on the implementation of the fast recipe (precomputed
    windows, denormals flushed, one thread): the paper recipe (early stopping), then its lr, batch
-   size, warm-up and cosine, gradient clipping, one lever more per row up to the fast recipe, and
+   size, warm-up and cosine, gradient clipping, the weights kept (the last epoch's instead of the
+   lowest validation loss's), one lever more per row up to the fast recipe, and
    alternatives (AdamW with decoupled weight decay 0.01; twice the batch; four times the batch at
    twice the lr). Each row: epochs run, best validation epoch, best validation loss, the first
    epoch whose validation loss reaches the paper recipe's best, time per epoch, the wall time to
@@ -66,7 +67,8 @@ def optim_rows(model: str) -> list[tuple[str, dict[str, Any]]]:
         (f"lr {fast['lr']:g}, {fast['epochs']} epochs, constant", {"lr": fast["lr"], **budget}),
         (f"+ batch {fast['batch_size']}", {"batch_size": fast["batch_size"]}),
         (f"+ warm-up {fast['warmup_epochs']} epochs, cosine", {"warmup_epochs": fast["warmup_epochs"], "cosine": True}),
-        (f"+ gradient clipping at {fast['grad_clip']:g} (the fast recipe)", {"grad_clip": fast["grad_clip"]}),
+        (f"+ gradient clipping at {fast['grad_clip']:g}", {"grad_clip": fast["grad_clip"]}),
+        ("+ keep the last epoch's weights (the fast recipe)", {"keep": fast["keep"]}),
     ]:
         if all(ladder.get(k) == v for k, v in change.items()):
             continue  # the paper recipe has it already
