@@ -143,6 +143,27 @@ def cmd_render(args) -> int:
     return 0
 
 
+def _add_training_options(p) -> None:
+    p.add_argument(
+        "--recipe",
+        choices=("fast", "paper"),
+        help="training recipe: fast, or paper (Appendix A's, to reproduce it); default: the model's, fast if any",
+    )
+    p.add_argument(
+        "--threads",
+        type=_positive,
+        default=1,
+        help="torch CPU threads (default 1: the small models gain little from more, and lose much when "
+        "other processes share the cores)",
+    )
+
+
+def _set_threads(threads: int) -> None:
+    import torch
+
+    torch.set_num_threads(threads)
+
+
 def _add_train(sub) -> None:
     p = sub.add_parser(
         "train",
@@ -153,6 +174,7 @@ def _add_train(sub) -> None:
     p.add_argument("--data", required=True, help="dataset folder")
     p.add_argument("--out", required=True, help="run folder (gets checkpoint.pt; an existing one needs --resume)")
     p.add_argument("--epochs", type=int, help="maximum epochs (default: the model's; early stopping on val)")
+    _add_training_options(p)
     p.add_argument(
         "--resume",
         action="store_true",
@@ -164,6 +186,8 @@ def _add_train(sub) -> None:
 def cmd_train(args) -> int:
     from saber_sim.training import train_run
 
+    _set_threads(args.threads)
+
     path = train_run(
         args.model,
         args.data,
@@ -173,6 +197,7 @@ def cmd_train(args) -> int:
         device=args.device,
         resume=args.resume,
         progress=not args.no_progress,
+        recipe=args.recipe,
     )
     print(path)
     return 0
@@ -203,6 +228,7 @@ def _add_evaluate(sub) -> None:
     )
     p.add_argument("--seeds", type=_positive, default=1, help="with --models: train seeds 0..K-1 of each model")
     p.add_argument("--epochs", type=int, help="with --models: maximum epochs")
+    _add_training_options(p)
     p.add_argument(
         "--episodes", type=int, nargs="+", help="test episodes to plot (default: normal, off-road, wrong-way)"
     )
@@ -213,8 +239,10 @@ def _add_evaluate(sub) -> None:
 def cmd_evaluate(args) -> int:
     from saber_sim.evaluation import RUNS, check_out, evaluate
     from saber_sim.metrics import to_markdown
+    from saber_sim.paper import headline, table1_with_paper, table3_with_paper
     from saber_sim.training import train_runs
 
+    _set_threads(args.threads)
     check_out(args.out, args.overwrite)
     runs = list(args.runs)
     if args.models:
@@ -226,6 +254,7 @@ def cmd_evaluate(args) -> int:
             epochs=args.epochs,
             device=args.device,
             progress=not args.no_progress,
+            recipe=args.recipe,
         )
     result = evaluate(
         args.data,
@@ -239,8 +268,14 @@ def cmd_evaluate(args) -> int:
     print(
         f"dataset {result['report']['dataset']['preset']} (content {result['report']['dataset']['content_hash'][:12]})"
     )
-    print("\nTable 1 (percent, mean ± std over seeds)\n" + to_markdown(result["table1"]))
-    print("Table 3: AUROC per anomaly class\n" + to_markdown(result["table3"]))
+    print(
+        "\nTable 1 (percent, mean ± std over seeds; the paper's figures on MAAD below each model)\n"
+        + to_markdown(table1_with_paper(result["table1"]))
+    )
+    print("Table 3: AUROC per anomaly class (paper: on MAAD)\n" + to_markdown(table3_with_paper(result["table3"])))
+    summary = headline(result["table1"], result["table3"])
+    if summary:
+        print(summary + "\n")
     print(f"outputs in {args.out}")
     return 0
 

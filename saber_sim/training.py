@@ -20,9 +20,9 @@ from saber_sim.errors import InputMissingError, OutputExistsError, UserError
 from saber_sim.features import FrameTensors, frame_tensors
 from saber_sim.jsonable import plain
 from saber_sim.models import detector_class, detector_from_checkpoint, load_checkpoint
-from saber_sim.models.base import Detector
+from saber_sim.models.base import RUN_CHECKPOINT, Detector
 
-CHECKPOINT = "checkpoint.pt"
+CHECKPOINT = RUN_CHECKPOINT
 #: dataset meta fields a checkpoint must agree with to score a dataset
 COMPATIBLE = ("preset_name", "preset_version", "dt")
 
@@ -34,15 +34,19 @@ def make_detector(
     seed: int | None = None,
     device: str | None = None,
     progress: bool = True,
+    recipe: str | None = None,
     **train_overrides: Any,
 ) -> Detector:
-    """A fresh detector by registry name, with training settings for torch models (None: the model's default)."""
+    """A fresh detector by registry name, with training settings for torch models (None: the model's default).
+
+    ``recipe``: one of the model's training recipes (``fast``, ``paper``; default: the model's own).
+    """
     cls = detector_class(name)
     if epochs is not None and (not isinstance(epochs, int) or isinstance(epochs, bool) or epochs < 1):
         raise UserError(f"--epochs must be an integer >= 1, got {epochs!r}")
     if not hasattr(cls, "default_train_config"):  # untrained baseline (CVM)
         return cls()
-    given = {"seed": seed, "device": device, "epochs": epochs}
+    given = {"seed": seed, "device": device, "epochs": epochs, "recipe": recipe}
     train = {"progress": progress, **{k: v for k, v in given.items() if v is not None}, **train_overrides}
     return cls(train=train)
 
@@ -63,13 +67,14 @@ def train_run(
     device: str | None = None,
     resume: bool = False,
     progress: bool = True,
+    recipe: str | None = None,
     **train_overrides: Any,
 ) -> Path:
     """Train ``name`` on ``data``'s train split (val for early stopping and the threshold); returns the checkpoint.
 
     ``out`` is the run folder; its ``checkpoint.pt`` is refused if it exists, unless
     ``resume``. A resumed run takes everything (model, seed, epochs, device, training
-    settings, dataset) from its checkpoint: a given ``seed``, ``epochs``, ``device`` or
+    settings, dataset) from its checkpoint: a given ``seed``, ``epochs``, ``device``, ``recipe`` or
     override that differs from it, another model or another dataset is a
     :class:`~saber_sim.errors.UserError`; a finished run is returned as it is. ``None``
     means "not given" (for a new run: the model's default; seed 0).
@@ -80,7 +85,9 @@ def train_run(
         if not path.is_file():
             raise InputMissingError(f"--resume: no checkpoint at {path}; train without --resume first")
         previous = load_checkpoint(path)
-        check_resumable(previous, path, name, meta, seed=seed, epochs=epochs, device=device, **train_overrides)
+        check_resumable(
+            previous, path, name, meta, seed=seed, epochs=epochs, device=device, recipe=recipe, **train_overrides
+        )
         if previous.get("complete"):
             return path
         det = detector_from_checkpoint(previous)
@@ -94,7 +101,9 @@ def train_run(
         if path.exists():
             raise OutputExistsError(f"{path} exists; pass --resume to continue it or choose another --out")
         previous = None
-        det = make_detector(name, epochs=epochs, seed=seed, device=device, progress=progress, **train_overrides)
+        det = make_detector(
+            name, epochs=epochs, seed=seed, device=device, progress=progress, recipe=recipe, **train_overrides
+        )
         seed = getattr(getattr(det, "train_config", None), "seed", 0 if seed is None else seed)
     check_output_file(path, overwrite=resume)
     splits = load_splits(data)
@@ -151,6 +160,7 @@ def train_runs(
     epochs: int | None = None,
     device: str | None = None,
     progress: bool = True,
+    recipe: str | None = None,
 ) -> list[Path]:
     """Train every model with every seed into ``runs_dir/<model>-seed<k>``; returns the run folders.
 
@@ -175,6 +185,7 @@ def train_runs(
                 device=device,
                 resume=(run / CHECKPOINT).exists(),
                 progress=progress,
+                recipe=recipe,
             )
             runs.append(run)
     return runs

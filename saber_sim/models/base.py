@@ -38,6 +38,7 @@ from saber_sim.features import (
 )
 
 CHECKPOINT_FORMAT = "saber-sim-checkpoint-v1"
+RUN_CHECKPOINT = "checkpoint.pt"  #: a run folder's checkpoint file
 
 
 class Detector(ABC):
@@ -157,7 +158,8 @@ def save_checkpoint(ckpt: dict[str, Any], path: str | os.PathLike) -> None:
 
 
 def load_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
-    """Load a checkpoint safely (``weights_only=True``); a one-line :class:`UserError` for any other file.
+    """Load a checkpoint file, or a run folder's :data:`RUN_CHECKPOINT`, safely (``weights_only=True``);
+    a one-line :class:`UserError` for any other file.
 
     The file must unpickle under ``weights_only`` and hold this format's fields: ``model`` (a
     name), ``config`` and ``state`` (dicts), ``threshold`` (a finite number or None).
@@ -165,8 +167,10 @@ def load_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
     import torch
 
     path = Path(path)
+    if path.is_dir():
+        path = path / RUN_CHECKPOINT
     if not path.is_file():
-        raise InputMissingError(f"no checkpoint at {path}" + ("" if not path.is_dir() else " (a folder)"))
+        raise InputMissingError(f"no checkpoint at {path}")
     try:
         with warnings.catch_warnings():  # torch warns about pickle protocols of files it then refuses
             warnings.simplefilter("ignore")

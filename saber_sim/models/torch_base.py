@@ -11,7 +11,8 @@ scoring, checkpoints) lives here::
     class My(TorchDetector):
         name = "my"
         Config = MyConfig
-        train_defaults = {"lr": 1e-3, "batch_size": 64}   # the paper's values for this model
+        train_defaults = {"lr": 1e-3, "batch_size": 64}   # the paper's values for this model ("paper")
+        extra_recipes = {"fast": {"lr": 1e-2, "cosine": True}}   # optional further named recipes
 
         def build(self) -> nn.Module: ...                 # from self.config
         def loss(self, module, x: WindowTensors) -> Tensor: ...    # scalar
@@ -21,16 +22,23 @@ scoring, checkpoints) lives here::
 validation loss, so stochastic parts (sampling, dropout) should follow ``module.training``.
 ``errors`` runs in eval mode under ``no_grad``; absent vehicles are set to NaN afterwards.
 
-Training windows are gathered batch by batch from the frames (memory stays O(batch) however
-many vehicles a scene has). A checkpoint holds ``config_dict()`` (model and train configs as
+Training and validation windows are precomputed once per fit as tensors on the device when they
+fit in ``TrainConfig.window_cache_mb`` (a batch is then an index into them, no per-batch gather);
+otherwise they are gathered batch by batch from the frames (memory stays O(batch) however many
+vehicles a scene has). A checkpoint holds ``config_dict()`` (model and train configs as
 plain dicts) and ``state()`` (the module's weights on CPU); both load with
 ``torch.load(weights_only=True)``. For resumable training, pass ``on_epoch_end`` to
 :meth:`TorchDetector.fit` and save :meth:`TorchDetector.training_state` from it (for instance
 ``det.save(path, training=det.training_state())``); ``fit(..., resume=that_dict)`` continues
 from the next epoch with the same optimiser, learning-rate schedule, RNG and early-stopping state.
 
-The optimiser is Adam by default (the paper's Appendix A) or SGD (``TrainConfig.optimizer``), with
-an optional StepLR schedule (``lr_step``, ``lr_gamma``) stepped once per epoch.
+The optimiser is Adam by default (the paper's Appendix A), AdamW or SGD (``TrainConfig.optimizer``),
+with an optional schedule stepped once per epoch: StepLR (``lr_step``, ``lr_gamma``), or a linear
+warm-up (``warmup_epochs``) and a cosine decay (``cosine``); optional gradient clipping
+(``grad_clip``) and denormal flushing (``flush_denormal``: trained weights produce denormal floats,
+which slow CPU arithmetic several-fold). A model's named recipes (:meth:`TorchDetector.recipes`:
+"paper", the published settings in ``train_defaults``, and any ``extra_recipes``) are sets of
+TrainConfig overrides; ``TrainConfig.recipe`` records which one a run started from.
 """
 
 from __future__ import annotations
@@ -39,7 +47,8 @@ import copy
 import math
 import numbers
 import warnings
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, fields
 from typing import Any, ClassVar
 
@@ -54,7 +63,8 @@ from saber_sim.models.base import Detector
 
 #: ``on_epoch_end(epoch, train_loss, val_loss)``; epoch counts from 0, val_loss is None without val
 EpochCallback = Callable[[int, float, float | None], None]
-OPTIMIZERS = ("adam", "sgd")
+OPTIMIZERS = ("adam", "adamw", "sgd")
+KEEP = ("best", "last")
 
 
 @dataclass
@@ -67,25 +77,41 @@ class ModelConfig:
 
 @dataclass
 class TrainConfig:
-    """Optimisation settings; defaults are Adam with L2 weight decay and a constant lr (Appendix A)."""
+    """Optimisation settings; defaults are Adam with L2 weight decay and a constant lr (Appendix A).
+
+    A model's named recipes (:attr:`TorchDetector.recipes`) are overrides of these defaults;
+    ``recipe`` records which one a config started from.
+    """
 
     epochs: int = 500
-    lr: float = 1e-3  #: initial learning rate
+    lr: float = 1e-3  #: initial (peak, with warm-up) learning rate
     batch_size: int = 64  #: training windows per step
-    weight_decay: float = 1e-6  #: L2 penalty added to the gradient (Adam and SGD alike)
-    optimizer: str = "adam"  #: "adam" or "sgd"
+    #: Adam/SGD: L2 penalty added to the gradient; AdamW: decoupled decay (times lr) per step
+    weight_decay: float = 1e-6
+    optimizer: str = "adam"  #: "adam", "adamw" or "sgd"
     #: SGD momentum; 0 is plain SGD, as MAAD's ``torch.optim.SGD(params, lr)``; must be 0 for Adam
     momentum: float = 0.0
     #: StepLR: lr times ``lr_gamma`` every ``lr_step`` epochs (None: constant lr)
     lr_step: int | None = None
     lr_gamma: float = 0.1  #: StepLR decay factor (torch's default)
+    warmup_epochs: int = 0  #: lr rises linearly to ``lr`` over these first epochs
+    cosine: bool = False  #: after warm-up, lr follows a half cosine from ``lr`` towards 0 at ``epochs``
+    grad_clip: float | None = None  #: clip the global gradient L2 norm to this before each step (None: off)
     #: stop after this many epochs without a better validation loss (None: run all epochs)
     patience: int | None = 50
+    #: weights kept after training: "best" (the epoch of the lowest validation loss, as early stopping keeps)
+    #: or "last" (the final epoch's, for a schedule that anneals the lr; "best" after a divergence)
+    keep: str = "best"
     seed: int = 0
     device: str = "cpu"  #: "cpu", "cuda" or "cuda:<i>"
     num_threads: int | None = None  #: torch CPU threads, process-wide, set on construction (None: keep)
+    #: flush denormal floats to zero while training and scoring (CPU; trained weights produce many)
+    flush_denormal: bool = False
+    #: precompute every training and validation window once when they fit in this many MiB (0: per batch)
+    window_cache_mb: float = 512.0
     eval_batch_size: int = 256  #: windows per scoring / validation batch
     progress: bool = True  #: tqdm bar over epochs
+    recipe: str = "paper"  #: the named recipe these settings started from (recorded in checkpoints)
 
     def __post_init__(self) -> None:
         counts = {"epochs": 1, "batch_size": 1, "eval_batch_size": 1, "seed": 0}
@@ -110,19 +136,42 @@ class TrainConfig:
             )
         if not (_finite(self.lr_gamma) and 0.0 < self.lr_gamma <= 1.0):
             raise UserError(f"lr_gamma must be in (0, 1], got {self.lr_gamma}")
+        if not _integer(self.warmup_epochs) or self.warmup_epochs < 0:
+            raise UserError(f"warmup_epochs must be an integer >= 0, got {self.warmup_epochs!r}")
+        if self.lr_step is not None and (self.cosine or self.warmup_epochs):
+            raise UserError("lr_step (StepLR) excludes cosine and warmup_epochs: choose one schedule")
+        if self.grad_clip is not None and (not _finite(self.grad_clip) or self.grad_clip <= 0):
+            raise UserError(f"grad_clip must be a finite number > 0 or None, got {self.grad_clip!r}")
+        if self.keep not in KEEP:
+            raise UserError(f"keep must be one of {KEEP}, got {self.keep!r}")
+        if not _finite(self.window_cache_mb) or self.window_cache_mb < 0:
+            raise UserError(f"window_cache_mb must be a finite number >= 0, got {self.window_cache_mb!r}")
         torch_device(self.device)
 
     def make_optimizer(self, params: Iterable[nn.Parameter]) -> torch.optim.Optimizer:
         """The configured optimiser over ``params``."""
         if self.optimizer == "sgd":
             return torch.optim.SGD(params, lr=self.lr, momentum=self.momentum, weight_decay=self.weight_decay)
+        if self.optimizer == "adamw":
+            return torch.optim.AdamW(params, lr=self.lr, weight_decay=self.weight_decay)
         return torch.optim.Adam(params, lr=self.lr, weight_decay=self.weight_decay)
 
-    def make_scheduler(self, optimizer: torch.optim.Optimizer) -> torch.optim.lr_scheduler.StepLR | None:
-        """The per-epoch StepLR schedule of ``optimizer``, or None for a constant lr."""
-        if self.lr_step is None:
+    def make_scheduler(self, optimizer: torch.optim.Optimizer) -> torch.optim.lr_scheduler.LRScheduler | None:
+        """The per-epoch lr schedule of ``optimizer`` (StepLR, or warm-up and cosine), or None for a constant lr."""
+        if self.lr_step is not None:
+            return torch.optim.lr_scheduler.StepLR(optimizer, step_size=self.lr_step, gamma=self.lr_gamma)
+        if not (self.cosine or self.warmup_epochs):
             return None
-        return torch.optim.lr_scheduler.StepLR(optimizer, step_size=self.lr_step, gamma=self.lr_gamma)
+        return torch.optim.lr_scheduler.LambdaLR(optimizer, lambda epoch: self.lr_factor(epoch))
+
+    def lr_factor(self, epoch: int) -> float:
+        """Multiplier of ``lr`` in ``epoch`` (from 0) under warm-up and cosine."""
+        w = self.warmup_epochs
+        if epoch < w:
+            return (epoch + 1) / (w + 1)
+        if not self.cosine:
+            return 1.0
+        return 0.5 * (1.0 + math.cos(math.pi * (epoch - w) / max(1, self.epochs - w)))
 
 
 def torch_device(name: str) -> torch.device:
@@ -183,12 +232,69 @@ def l2(a: Tensor, b: Tensor, eps: float = 0.0) -> Tensor:
     return torch.sqrt(((a - b) ** 2).sum(-1) + eps)
 
 
+def window_bytes(n_slots: int, window: int) -> int:
+    """Bytes of one window's :class:`WindowTensors` (all fields) with ``n_slots`` vehicle slots."""
+    per_step = n_slots * (2 * 4 + 6 * 4 + 3 + 2 * 8) + n_slots * n_slots * (2 * 4 + 1)
+    return window * per_step + n_slots
+
+
+class WindowSource:
+    """Windows of one frame set by index: precomputed once as tensors on the device when they fit
+    in ``cache_mb`` MiB (a batch is then an index into them), otherwise gathered batch by batch."""
+
+    def __init__(
+        self,
+        frames: FrameTensors,
+        starts: np.ndarray,
+        window: int,
+        radius: float,
+        device: torch.device,
+        cache_mb: float = 0.0,
+        chunk: int = 1024,
+    ) -> None:
+        self.frames, self.starts, self.window, self.radius, self.device = frames, starts, window, radius, device
+        self.tensors: WindowTensors | None = None
+        if len(starts) and len(starts) * window_bytes(frames.n_slots, window) <= cache_mb * 2**20:
+            parts = [self._gather(starts[i : i + chunk]) for i in range(0, len(starts), chunk)]
+            self.tensors = WindowTensors(
+                **{f.name: torch.cat([getattr(b, f.name) for b in parts]) for f in fields(WindowTensors)}
+            )
+
+    def __len__(self) -> int:
+        return len(self.starts)
+
+    def _gather(self, starts: np.ndarray) -> WindowTensors:
+        return to_tensors(gather(self.frames, starts, self.window, self.radius), self.device)
+
+    def batch(self, index: np.ndarray) -> WindowTensors:
+        """The windows ``starts[index]``."""
+        if self.tensors is None:
+            return self._gather(self.starts[index])
+        i = torch.as_tensor(index, device=self.device)
+        return WindowTensors(**{f.name: getattr(self.tensors, f.name)[i] for f in fields(WindowTensors)})
+
+
+@contextmanager
+def flushed_denormals(enabled: bool) -> Iterator[None]:
+    """Flush denormal floats to zero inside the block (if ``enabled`` and supported), then restore torch's default."""
+    if not (enabled and torch.set_flush_denormal(True)):
+        yield
+        return
+    try:
+        yield
+    finally:
+        torch.set_flush_denormal(False)
+
+
 class TorchDetector(Detector):
     """A detector backed by an ``nn.Module``; see the module docstring for the subclass contract."""
 
     Config: ClassVar[type[ModelConfig]] = ModelConfig
-    #: TrainConfig overrides for this model (e.g. the paper's lr and batch size)
+    #: TrainConfig overrides of this model's published recipe, "paper" (e.g. the paper's lr and batch size)
     train_defaults: ClassVar[dict[str, Any]] = {}
+    #: further named recipes, each a full set of TrainConfig overrides (like ``train_defaults``)
+    extra_recipes: ClassVar[dict[str, dict[str, Any]]] = {}
+    default_recipe: ClassVar[str] = "paper"  #: the recipe a new detector trains with unless told otherwise
 
     def __init__(self, config: ModelConfig | None = None, train: TrainConfig | dict[str, Any] | None = None) -> None:
         """``train``: a full TrainConfig, or a dict of overrides on :meth:`default_train_config`."""
@@ -211,11 +317,22 @@ class TorchDetector(Detector):
             self.module = self.build().to(self.device)
         self.history: list[list[float | None]] = []  #: [train_loss, val_loss] per epoch
         self._progress: _Progress | None = None
+        self._sources: list[WindowSource] = []  #: windows precomputed for the fit in progress
 
     @classmethod
-    def default_train_config(cls, **overrides: Any) -> TrainConfig:
-        """This model's TrainConfig: TrainConfig defaults, then ``train_defaults``, then ``overrides``."""
-        return TrainConfig(**{**cls.train_defaults, **overrides})
+    def recipes(cls) -> dict[str, dict[str, Any]]:
+        """Name -> TrainConfig overrides of every training recipe of this model ("paper" first)."""
+        return {"paper": cls.train_defaults, **cls.extra_recipes}
+
+    @classmethod
+    def default_train_config(cls, recipe: str | None = None, **overrides: Any) -> TrainConfig:
+        """This model's TrainConfig: TrainConfig defaults, then ``recipe``'s (default: ``default_recipe``), then
+        ``overrides``."""
+        name = cls.default_recipe if recipe is None else recipe
+        recipes = cls.recipes()
+        if name not in recipes:
+            raise UserError(f"{cls.name} has no training recipe {name!r}; its recipes: {', '.join(recipes)}")
+        return TrainConfig(**{**recipes[name], **overrides, "recipe": name})
 
     # -- subclass hooks -----------------------------------------------------------------
     def build(self) -> nn.Module:
@@ -238,7 +355,8 @@ class TorchDetector(Detector):
         on_epoch_end: EpochCallback | None = None,
         resume: dict[str, Any] | None = None,
     ) -> None:
-        """Train, keeping the weights of the lowest validation loss (train loss without ``val``).
+        """Train, keeping the weights of the lowest validation loss (train loss without ``val``), or with
+        ``keep="last"`` those of the last epoch.
 
         ``resume`` is a :meth:`training_state` dict; ``on_epoch_end`` runs after every epoch. A
         non-finite training or validation loss (a diverging optimiser) ends training like early
@@ -260,7 +378,27 @@ class TorchDetector(Detector):
         if resume is not None:
             self._resume(prog, resume)
         self._progress = prog
+        with flushed_denormals(cfg.flush_denormal):
+            self._sources = [self._source(train, starts, cfg.window_cache_mb)]
+            if val is not None:
+                self._sources.append(self._source(val, window_starts(val, self.window), cfg.window_cache_mb))
+            try:
+                finished = self._run_epochs(prog, train, val, starts, on_epoch_end)
+            finally:
+                self._sources = []
+        if not (finished and cfg.keep == "last"):
+            self.module.load_state_dict(prog.best_state)
 
+    def _run_epochs(
+        self,
+        prog: _Progress,
+        train: FrameTensors,
+        val: FrameTensors | None,
+        starts: np.ndarray,
+        on_epoch_end: EpochCallback | None,
+    ) -> bool:
+        """The epochs left; False if a loss went non-finite (training stopped there)."""
+        cfg, opt, shuffle = self.train_config, prog.optimizer, prog.shuffle
         last = prog.epoch if self._patience_spent(prog) else cfg.epochs
         bar = tqdm(
             range(prog.epoch, last), initial=prog.epoch, total=cfg.epochs, desc=self.name, disable=not cfg.progress
@@ -274,7 +412,8 @@ class TorchDetector(Detector):
                 val_loss = self.validation_loss(val) if val is not None else None
             if not math.isfinite(train_loss) or (val_loss is not None and not math.isfinite(val_loss)):
                 self._diverged(prog, epoch, train_loss, val_loss)
-                break
+                bar.close()
+                return False
             monitored = train_loss if val_loss is None else val_loss
             if monitored < prog.best_loss:
                 prog.best_loss, prog.best_state, prog.bad_epochs = monitored, self._weights(), 0
@@ -288,7 +427,7 @@ class TorchDetector(Detector):
             if self._patience_spent(prog):
                 break
         bar.close()
-        self.module.load_state_dict(prog.best_state)
+        return True
 
     def _diverged(self, prog: _Progress, epoch: int, train_loss: float, val_loss: float | None) -> None:
         """A non-finite loss: an error before any finished epoch, else a stop that keeps the best weights."""
@@ -322,23 +461,33 @@ class TorchDetector(Detector):
         prog.best_state = resume["best_state_dict"]
         self.history = [list(h) for h in resume["history"]]
 
+    def _source(self, frames: FrameTensors, starts: np.ndarray, cache_mb: float = 0.0) -> WindowSource:
+        """The windows ``starts`` of ``frames``: the ones :meth:`_fit` precomputed, else gathered per batch."""
+        for source in self._sources:
+            if source.frames is frames and np.array_equal(source.starts, starts):
+                return source
+        return WindowSource(frames, starts, self.window, self.radius, self.device, cache_mb)
+
     def _train_epoch(
         self, frames: FrameTensors, starts: np.ndarray, opt: torch.optim.Optimizer, shuffle: torch.Generator
     ) -> float:
+        cfg = self.train_config
+        source = self._source(frames, starts)
         self.module.train()
         order = torch.randperm(len(starts), generator=shuffle).numpy()
-        total, count = 0.0, 0
-        for i in range(0, len(order), self.train_config.batch_size):
-            s = starts[order[i : i + self.train_config.batch_size]]
-            loss = self.loss(self.module, to_tensors(gather(frames, s, self.window, self.radius), self.device))
+        total = 0.0
+        for i in range(0, len(order), cfg.batch_size):
+            index = order[i : i + cfg.batch_size]
+            loss = self.loss(self.module, source.batch(index))
             if not torch.isfinite(loss):
                 return math.nan  # diverged: _fit stops here and keeps the best weights
             opt.zero_grad(set_to_none=True)
             loss.backward()
+            if cfg.grad_clip is not None:
+                nn.utils.clip_grad_norm_(self.module.parameters(), cfg.grad_clip)
             opt.step()
-            total += loss.item() * len(s)
-            count += len(s)
-        return total / count
+            total += loss.item() * len(index)
+        return total / len(order)
 
     def validation_loss(self, frames: FrameTensors) -> float:
         """Mean :meth:`loss` over all windows of ``frames``, eval mode (weighted by windows per batch)."""
@@ -348,11 +497,13 @@ class TorchDetector(Detector):
                 f"{self.name}: no validation windows of {self.window} steps: the val split is empty or its "
                 "episodes are shorter; generate a dataset with --val-episodes > 0"
             )
+        source = self._source(frames, starts)
         self.module.eval()
         total = 0.0
         with torch.no_grad():
-            for s, batch in self._batches(frames, starts):
-                total += self.loss(self.module, to_tensors(batch, self.device)).item() * len(s)
+            for i in range(0, len(starts), self.eval_batch_size):
+                index = np.arange(i, min(i + self.eval_batch_size, len(starts)))
+                total += self.loss(self.module, source.batch(index)).item() * len(index)
         return total / len(starts)
 
     def training_state(self) -> dict[str, Any]:
@@ -381,7 +532,7 @@ class TorchDetector(Detector):
     def window_errors(self, batch: WindowBatch) -> np.ndarray:
         """Per-step errors ``(B, T, N)`` from :meth:`errors`, NaN for vehicles not in the window."""
         self.module.eval()
-        with torch.no_grad():
+        with torch.no_grad(), flushed_denormals(self.train_config.flush_denormal):
             e = self.errors(self.module, to_tensors(batch, self.device))
         e = e.detach().to("cpu", torch.float64).numpy()
         return np.where(batch.vehicle_mask[:, None, :], e, np.nan)
@@ -414,7 +565,7 @@ class _Progress:
     """Training state carried across epochs (and across a resume)."""
 
     optimizer: torch.optim.Optimizer
-    scheduler: torch.optim.lr_scheduler.StepLR | None  #: stepped after every epoch
+    scheduler: torch.optim.lr_scheduler.LRScheduler | None  #: stepped after every epoch
     shuffle: torch.Generator
     best_state: dict[str, Tensor]
     epoch: int = 0  #: finished epochs

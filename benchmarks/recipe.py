@@ -1,0 +1,250 @@
+"""Training recipe levers for SABeR-VAE / SABeR-AE on ``maad``, each measured beside the paper recipe in one run.
+
+    python benchmarks/recipe.py [--data data/maad] [--model saber-vae] [--seeds 0] [--parts speed,contention,optim]
+                                [--warm-start pretrained/saber-vae-seed0] [--speed-epochs 3] [--compile]
+
+1. ``speed``: implementation levers, which leave the optimisation as it is. From trained weights
+   (``--warm-start``: denormals appear only once the weights have trained), ``--speed-epochs``
+   epochs of the paper recipe as it was (windows gathered per batch, denormals kept, the paper's
+   batch size, one thread), then with precomputed windows, with denormals flushed, with the fast
+   recipe's batch size (where it differs), with all torch threads, and (``--compile``) with
+   ``torch.compile``.
+2. ``contention``: as many training processes at once as there are cores, first with one torch
+   thread each, then with all the cores' threads each: their epoch time against one process alone.
+3. ``optim``: optimisation levers from scratch, on the implementation of the fast recipe (precomputed
+   windows, denormals flushed, one thread): the paper recipe (early stopping), then its lr, batch
+   size, warm-up and cosine, gradient clipping, the weights kept (the last epoch's instead of the
+   lowest validation loss's), one lever more per row up to the fast recipe, and
+   alternatives (AdamW with decoupled weight decay 0.01; twice the batch; four times the batch at
+   twice the lr). Each row: epochs run, best validation epoch, best validation loss, the first
+   epoch whose validation loss reaches the paper recipe's best, time per epoch, the wall time to
+   that epoch, and what the kept weights detect: their one-step prediction error on the normal
+   validation split, and the test split's overall and wrong-way AUROC.
+
+Model selection is the normal validation split's loss throughout; the test metrics are printed,
+never used to choose an epoch or a row.
+Times: wall and process CPU seconds (the CPU time is what an idle machine's wall time would be
+with one thread); the 1-minute load average is printed with every row.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import subprocess
+import sys
+import time
+from typing import Any
+
+import numpy as np
+import torch
+
+from saber_sim.data.io import read_dataset
+from saber_sim.metrics import frame_table, run_metrics
+from saber_sim.models import detector_class, load_checkpoint
+from saber_sim.scoring import score_frames
+from saber_sim.training import checkpoint_path, load_splits, make_detector
+
+#: (row, TrainConfig overrides on the paper recipe) of the speed part; "threads" and "compile" are extra keys
+SPEED_ROWS: list[tuple[str, dict[str, Any]]] = [
+    ("paper recipe as published (gather per batch, denormals kept, the paper's batch, 1 thread)", {}),
+    ("+ precomputed windows", {"window_cache_mb": 512.0}),
+    ("+ denormals flushed", {"window_cache_mb": 512.0, "flush_denormal": True}),
+]
+
+
+def optim_rows(model: str) -> list[tuple[str, dict[str, Any]]]:
+    """(row, full TrainConfig overrides) of the optimisation part: the paper recipe, then one lever more per row."""
+    cls = detector_class(model)
+    paper, fast = cls.recipes()["paper"], cls.recipes()["fast"]
+    impl = {"window_cache_mb": 512.0, "flush_denormal": True}
+    budget = {"epochs": fast["epochs"], "patience": None}
+    ladder = {**paper, **impl}
+    rows = [("paper recipe (lr 5e-5, early stopping, 500 epochs at most)", {**ladder, "recipe": "paper"})]
+    for name, change in [
+        (f"lr {fast['lr']:g}, {fast['epochs']} epochs, constant", {"lr": fast["lr"], **budget}),
+        (f"+ batch {fast['batch_size']}", {"batch_size": fast["batch_size"]}),
+        (f"+ warm-up {fast['warmup_epochs']} epochs, cosine", {"warmup_epochs": fast["warmup_epochs"], "cosine": True}),
+        (f"+ gradient clipping at {fast['grad_clip']:g}", {"grad_clip": fast["grad_clip"]}),
+        ("+ keep the last epoch's weights (the fast recipe)", {"keep": fast["keep"]}),
+    ]:
+        if all(ladder.get(k) == v for k, v in change.items()):
+            continue  # the paper recipe has it already
+        ladder = {**ladder, **change}
+        rows.append((name, {**ladder, "recipe": "paper"}))
+    alternatives = [
+        ("fast recipe, AdamW with weight decay 0.01", {"optimizer": "adamw", "weight_decay": 0.01}),
+        ("fast recipe, batch x2", {"batch_size": 2 * fast["batch_size"]}),
+        ("fast recipe, batch x4 at lr x2", {"batch_size": 4 * fast["batch_size"], "lr": 2 * fast["lr"]}),
+    ]
+    rows += [(name, {**fast, **change, "recipe": "fast"}) for name, change in alternatives]
+    return rows
+
+
+def timed_fit(model: str, splits, train: dict[str, Any], seed: int, warm: dict | None = None, compiled: bool = False):
+    """Fit a fresh detector (warm-started from ``warm`` weights); ``(detector, [(wall, cpu) per epoch], compile s)``."""
+    threads = train.pop("threads", 1)
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        recipe = train.pop("recipe", "paper")
+        det = make_detector(model, seed=seed, progress=False, recipe=recipe, **train)
+        if warm is not None:
+            det.module.load_state_dict(warm)
+        compile_s = 0.0
+        if compiled:
+            det.loss = torch.compile(det.loss)
+        marks = [(time.perf_counter(), time.process_time())]
+        times = []
+
+        def tick(epoch, train_loss, val_loss):
+            now = (time.perf_counter(), time.process_time())
+            times.append((now[0] - marks[-1][0], now[1] - marks[-1][1]))
+            marks.append(now)
+
+        det.fit(splits["train"], splits["val"], on_epoch_end=tick)
+        if compiled:  # the first epoch holds the compilation; report it apart
+            compile_s = times[0][0] - min(t[0] for t in times[1:])
+            times = times[1:]
+        return det, times, compile_s
+    finally:
+        torch.set_num_threads(before)
+
+
+def mean_times(times: list[tuple[float, float]]) -> tuple[float, float]:
+    return sum(t[0] for t in times) / len(times), sum(t[1] for t in times) / len(times)
+
+
+def speed_part(args, splits, warm: dict) -> None:
+    cls = detector_class(args.model)
+    paper, fast = cls.recipes()["paper"], cls.recipes()["fast"]
+    base = {**paper, "epochs": args.speed_epochs, "patience": None, "window_cache_mb": 0.0}
+    rows = [(name, {**base, **change}) for name, change in SPEED_ROWS]
+    tuned = {**base, "window_cache_mb": 512.0, "flush_denormal": True, "batch_size": fast["batch_size"]}
+    if fast["batch_size"] != paper["batch_size"]:
+        rows.append((f"+ batch {fast['batch_size']} (the fast recipe's)", tuned))
+    cores = len(os.sched_getaffinity(0))
+    if cores > 1:
+        rows.append((f"+ {cores} torch threads", {**tuned, "threads": cores}))
+    if args.compile:
+        rows.append(("+ torch.compile of the loss (1 thread)", {**tuned, "compile": True}))
+    print(f"\n## Speed levers: {args.speed_epochs} epochs from {args.warm_start}, {args.model}")
+    print("| implementation | wall s/epoch | CPU s/epoch | speed-up (CPU) | compile [s] | load |")
+    print("|---|---|---|---|---|---|")
+    timed_fit(args.model, splits, {**base, "epochs": 1}, args.seeds[0], warm)  # untimed: one-time start-up costs
+    reference = None
+    for name, train in rows:
+        compiled = train.pop("compile", False)
+        _, times, compile_s = timed_fit(args.model, splits, dict(train), args.seeds[0], warm, compiled)
+        wall, cpu = mean_times(times)
+        reference = reference or cpu
+        comp = f"{compile_s:.0f}" if compiled else "-"
+        print(f"| {name} | {wall:.2f} | {cpu:.2f} | {reference / cpu:.2f}x | {comp} | {os.getloadavg()[0]:.2f} |")
+
+
+def contention_part(args) -> None:
+    cores = len(os.sched_getaffinity(0))
+    print(f"\n## Contention: {cores} training processes at once (fast recipe, {args.speed_epochs} epochs each)")
+    print("| torch threads per process | processes | wall s/epoch (mean) | vs one process alone | load |")
+    print("|---|---|---|---|---|")
+    for threads in sorted({1, cores}):
+        alone = _epoch_times(args, threads, 1)[0]
+        together = _epoch_times(args, threads, cores)
+        mean = sum(together) / len(together)
+        print(f"| {threads} | 1 | {alone:.2f} | 1.00x | {os.getloadavg()[0]:.2f} |")
+        print(f"| {threads} | {cores} | {mean:.2f} | {mean / alone:.2f}x | {os.getloadavg()[0]:.2f} |")
+
+
+def _epoch_times(args, threads: int, processes: int) -> list[float]:
+    """Mean wall s/epoch of each of ``processes`` concurrent children timing the fast recipe with ``threads``."""
+    cmd = [sys.executable, __file__, "--child", str(threads), "--data", args.data, "--model", args.model]
+    cmd += ["--speed-epochs", str(args.speed_epochs), "--warm-start", args.warm_start]
+    env = {**os.environ, "OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads)}
+    children = [subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True, env=env) for _ in range(processes)]
+    out = [json.loads(c.communicate()[0].strip().splitlines()[-1]) for c in children]
+    if any(c.returncode for c in children):
+        raise SystemExit("a contention child failed")
+    return [o["wall"] for o in out]
+
+
+def child(args, splits, warm: dict) -> None:
+    cls = detector_class(args.model)
+    train = {**cls.recipes()["fast"], "epochs": args.speed_epochs, "threads": args.child, "recipe": "fast"}
+    _, times, _ = timed_fit(args.model, splits, train, args.seeds[0], warm)
+    print(json.dumps({"wall": mean_times(times)[0]}))
+
+
+def optim_part(args, splits) -> None:
+    rows = optim_rows(args.model)
+    print(f"\n## Optimisation levers from scratch, {args.model}, seeds {args.seeds}")
+    print(
+        "(paper best at: the first epoch whose validation loss is at most the paper recipe's best, same seed; "
+        "val pred [m]: the kept weights' mean one-step prediction error on the normal validation split; "
+        "test AUROC and wrong-way AUROC of the kept weights, reported only, never used to choose)"
+    )
+    print(
+        "| recipe | seed | epochs run | best epoch | best val loss | paper best at | wall s/epoch | CPU s/epoch "
+        "| wall to paper best [s] | val pred [m] | test AUROC | wrong-way AUROC | load |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    for seed in args.seeds:
+        target = None
+        for name, train in rows:
+            det, times, _ = timed_fit(args.model, splits, dict(train), seed)
+            val = [math.inf if v is None else v for _, v in det.history]
+            best = min(range(len(val)), key=val.__getitem__)
+            target = val[best] if target is None else target
+            reach = next((e for e, v in enumerate(val) if v <= target), None)
+            wall, cpu = mean_times(times)
+            to_target = "-" if reach is None else f"{sum(t[0] for t in times[: reach + 1]):.0f}"
+            val_pred = float(np.nanmean(det.score_vehicles(splits["val"])))
+            auroc, wrong_way = test_quality(det, args.data, splits["test"])
+            print(
+                f"| {name} | {seed} | {len(val)} | {best + 1} | {val[best]:.4f} | "
+                f"{'-' if reach is None else reach + 1} | {wall:.2f} | {cpu:.2f} | {to_target} | {val_pred:.3f} | "
+                f"{100 * auroc:.1f} | {100 * wrong_way:.1f} | {os.getloadavg()[0]:.2f} |",
+                flush=True,
+            )
+
+
+def test_quality(det, data: str, test) -> tuple[float, float]:
+    """Overall and wrong-way test AUROC of a trained detector (MAAD's protocol)."""
+    frames, _ = score_frames(det, test)
+    labels = frame_table(read_dataset(data, ("test",))["test"])
+    result = run_metrics(labels, frames.assign(model=det.name, seed=0))
+    per_class = result["class"].set_index("group")["auroc"]
+    return float(result["overall"]["auroc"].iloc[0]), float(per_class.get("wrong_way", np.nan))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--data", default="data/maad")
+    ap.add_argument("--model", default="saber-vae", choices=("saber-vae", "saber-ae"))
+    ap.add_argument("--seeds", type=lambda s: [int(x) for x in s.split(",")], default=[0], help="comma-separated")
+    ap.add_argument("--parts", default="speed,contention,optim", help="comma-separated: speed, contention, optim")
+    ap.add_argument("--warm-start", help="trained run whose weights the speed parts start from (default: pretrained)")
+    ap.add_argument("--speed-epochs", type=int, default=3)
+    ap.add_argument("--compile", action="store_true", help="also time torch.compile (its compilation takes minutes)")
+    ap.add_argument("--child", type=int, help=argparse.SUPPRESS)  # internal: one contention process, N threads
+    args = ap.parse_args()
+    args.warm_start = args.warm_start or f"pretrained/{args.model}-seed{args.seeds[0]}"
+    splits = load_splits(args.data, ("train", "val", "test"))
+    parts = {p.strip() for p in args.parts.split(",")}
+    warm = None
+    if args.child is not None or parts & {"speed", "contention"}:
+        warm = load_checkpoint(checkpoint_path(args.warm_start))["state"]["state_dict"]
+    if args.child is not None:
+        return child(args, splits, warm)
+    print(f"{os.cpu_count()} CPU cores ({len(os.sched_getaffinity(0))} usable), torch {torch.__version__}")
+    if "speed" in parts:
+        speed_part(args, splits, warm)
+    if "contention" in parts:
+        contention_part(args)
+    if "optim" in parts:
+        optim_part(args, splits)
+
+
+if __name__ == "__main__":
+    main()
