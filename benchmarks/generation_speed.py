@@ -3,8 +3,9 @@
     python benchmarks/generation_speed.py [--episodes 60] [--workers-preset maad4x]
 
 Both loops run the same scenes (same episode seeds, scene configs and env seeds) in this
-process, one after the other; the plain loop calls ``env.step`` with highway-env's default
-Kinematics observation, the generator skips the observation and records every vehicle.
+process, one after the other; the plain loop calls ``env.step`` on highway-env's stock road
+with its default Kinematics observation, the generator runs on the indexed road
+(``envs.indexed_road``), skips the observation and records every vehicle.
 """
 
 from __future__ import annotations
@@ -15,13 +16,13 @@ import time
 import numpy as np
 
 from envs.divided_highway import DividedHighwayEnv
-from saber_sim.data.generator import base_config, episode_tasks, generate_tables, run_episode, scene_config
+from saber_sim.data.generator import base_config, episode_tasks, generate_tables, make_env, run_episode, scene_config
 from saber_sim.data.presets import get_preset
 
 
 def plain_loop(preset, tasks) -> tuple[int, float]:
     """Vehicle-steps and seconds of a plain env.step loop over the tasks' first scene draws."""
-    env = DividedHighwayEnv(config=base_config(preset))
+    env = DividedHighwayEnv(config={**base_config(preset), "indexed_road": False})
     vehicle_steps, start = 0, time.perf_counter()
     for task in tasks:
         rng = np.random.default_rng(task.seed)
@@ -34,8 +35,9 @@ def plain_loop(preset, tasks) -> tuple[int, float]:
 
 
 def generator_loop(preset, tasks) -> tuple[int, float]:
+    env = make_env(preset)
     start = time.perf_counter()
-    rows = sum(len(run_episode(preset, t)) for t in tasks)
+    rows = sum(len(run_episode(preset, t, env)) for t in tasks)
     return rows, time.perf_counter() - start
 
 

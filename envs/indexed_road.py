@@ -19,6 +19,9 @@ results exactly and does less:
   sphere test's bound (plus a millimetre, far above rounding) cannot collide and are
   skipped; the rest go through the stock ``handle_collisions`` in the stock order, so
   impacts and crash flags are set exactly as before.
+
+Roads with fewer than :data:`INDEX_FROM` vehicles keep the stock search and collision loop,
+which cost less there than building the index.
 """
 
 from __future__ import annotations
@@ -33,6 +36,7 @@ from highway_env.vehicle.objects import Landmark, RoadObject
 
 PREFILTER_MARGIN = 1e-3  # [m] added to the sphere bound so rounding never drops a pair the stock test keeps
 CLOSEST_LANE_TOLERANCE = 1e-6  # [] relative: lanes this close to the best get the stock comparison
+INDEX_FROM = 8  # vehicles: on emptier roads the stock searches cost less than building the index
 
 
 class IndexedNetwork(RoadNetwork):
@@ -58,14 +62,7 @@ class _StraightLanes:
         self.indexes = list(lanes)
         self.lanes = list(lanes.values())
         straight = bool(self.lanes) and all(type(lane) is StraightLane for lane in self.lanes)
-        self.rows = (
-            [
-                tuple(map(float, (*ln.start, *ln.direction, *ln.direction_lateral, ln.length, ln.heading)))
-                for ln in self.lanes
-            ]
-            if straight
-            else None
-        )
+        self.rows = [_plain_geometry(lane) for lane in self.lanes] if straight else None
 
     def closest(self, position: np.ndarray, heading: float | None) -> LaneIndex | None:
         """The lane ``RoadNetwork.get_closest_lane_index`` picks, or None to leave it to that search.
@@ -110,6 +107,8 @@ class IndexedRoad(Road):
         self._frame: _SortedLanes | None = None
 
     def act(self) -> None:
+        if len(self.vehicles) < INDEX_FROM:
+            return super().act()
         self._frame = _SortedLanes([o for o in self.vehicles + self.objects if not isinstance(o, Landmark)])
         try:
             super().act()
@@ -123,6 +122,8 @@ class IndexedRoad(Road):
         return self._frame.neighbours(vehicle, self.network.get_lane(lane_index))
 
     def step(self, dt: float) -> None:
+        if len(self.vehicles) < INDEX_FROM:
+            return super().step(dt)
         for vehicle in self.vehicles:
             vehicle.step(dt)
         near = _near_pairs(self.vehicles, dt)

@@ -66,6 +66,30 @@ def _seed(args) -> int:
     return 0 if args.seed is None else args.seed
 
 
+def _add_backend(p: argparse.ArgumentParser, what: str) -> None:
+    """--backend, --workers and --address: where ``what`` runs (output identical on every backend)."""
+    from saber_sim.backends import BACKENDS
+
+    p.add_argument(
+        "--backend",
+        default="processes",
+        choices=BACKENDS,
+        help=f"where {what} run: local processes (default) or Ray (pip install 'saber-sim[ray]'); output identical",
+    )
+    p.add_argument(
+        "--workers",
+        type=int,
+        help="local processes (default 1), or with --backend ray a local Ray's CPUs (default all)",
+    )
+    p.add_argument("--address", help="with --backend ray: a running Ray cluster (default: start a local one)")
+
+
+def _backend(args):
+    from saber_sim.backends import Backend
+
+    return Backend(args.backend, args.workers, args.address)
+
+
 def _add_generate(sub) -> None:
     p = sub.add_parser(
         "generate",
@@ -74,7 +98,11 @@ def _add_generate(sub) -> None:
     )
     p.add_argument("--preset", default="maad", help="preset id or name (default: maad, the latest maad-vN)")
     p.add_argument("--out", required=True, help="output folder (an existing one is refused, unless --overwrite)")
-    p.add_argument("--workers", type=int, default=1, help="parallel processes (output identical to 1)")
+    p.add_argument("--scale", type=int, help="every episode count of the preset times N (same class balance)")
+    _add_backend(p, "episodes")
+    p.add_argument(
+        "--shard-episodes", type=int, help="episodes per task (default: ~64 vehicle-episodes); output identical"
+    )
     p.add_argument("--overwrite", action="store_true", help="replace --out if it holds a saber-sim dataset")
     p.add_argument("--train-episodes", type=int)
     p.add_argument("--val-episodes", type=int)
@@ -91,9 +119,11 @@ def _add_generate(sub) -> None:
 
 def cmd_generate(args) -> int:
     from saber_sim.data.generator import generate
-    from saber_sim.data.presets import customise, customise_road, get_preset
+    from saber_sim.data.presets import customise, customise_road, get_preset, scaled
 
     preset = get_preset(args.preset)
+    if args.scale is not None:
+        preset = scaled(preset, args.scale)
     preset = customise(
         preset,
         train_episodes=args.train_episodes,
@@ -113,6 +143,9 @@ def cmd_generate(args) -> int:
         overwrite=args.overwrite,
         progress=not args.no_progress,
         maad=args.maad_export,
+        backend=args.backend,
+        address=args.address,
+        shard_episodes=args.shard_episodes,
     )
     print(json.dumps({"out": str(args.out), "preset": meta["preset"], "counts": meta["counts"]}, indent=2))
     return 0
@@ -203,6 +236,7 @@ def _add_evaluate(sub) -> None:
     )
     p.add_argument("--seeds", type=_positive, default=1, help="with --models: train seeds 0..K-1 of each model")
     p.add_argument("--epochs", type=int, help="with --models: maximum epochs")
+    _add_backend(p, "the (model, seed) training runs (one CPU each, or a GPU with --device cuda)")
     p.add_argument(
         "--episodes", type=int, nargs="+", help="test episodes to plot (default: normal, off-road, wrong-way)"
     )
@@ -226,6 +260,7 @@ def cmd_evaluate(args) -> int:
             epochs=args.epochs,
             device=args.device,
             progress=not args.no_progress,
+            backend=_backend(args),
         )
     result = evaluate(
         args.data,

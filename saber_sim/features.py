@@ -15,7 +15,7 @@ its rolling buffer, a small table of the same schema, through the same two funct
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -156,6 +156,32 @@ def frame_tensors(
         np.concatenate([np.arange(a, b + 1) for a, b in zip(t_min, t_max)]) if len(ep_keys) else np.zeros(0, np.int64)
     )
     return FrameTensors(X, C, L, L_mask, present, label, frame_episode, frame_t.astype(np.int64), vehicle_id)
+
+
+def concat_frames(parts: Sequence[FrameTensors]) -> FrameTensors:
+    """Frame tensors of consecutive tables (whole episodes, ascending ids) as those of their concatenation.
+
+    Each part's vehicle slots are padded to the widest part's, as :func:`frame_tensors` pads
+    every episode to the widest episode, so a split read file by file gives the tensors of the
+    whole split without the whole table in memory.
+    """
+    if len(parts) == 1:
+        return parts[0]
+    n = max(p.n_slots for p in parts)
+    pad = {"X": 0.0, "C": 0.0, "L": 0.0, "L_mask": False, "present": False, "label": -1, "vehicle_id": -1}
+
+    def padded(p: FrameTensors, name: str) -> np.ndarray:
+        a = getattr(p, name)
+        widths = [(0, 0)] * a.ndim
+        widths[1] = (0, n - a.shape[1])
+        return np.pad(a, widths, constant_values=pad[name])
+
+    slotted = {name: np.concatenate([padded(p, name) for p in parts]) for name in pad}
+    return FrameTensors(
+        **slotted,
+        episode_id=np.concatenate([p.episode_id for p in parts]),
+        t=np.concatenate([p.t for p in parts]),
+    )
 
 
 def window_starts(frames: FrameTensors, T: int = WINDOW, stride: int = 1) -> np.ndarray:

@@ -14,10 +14,11 @@ from pathlib import Path
 from typing import Any
 
 from saber_sim.atomic import check_output_file
-from saber_sim.data.io import is_dataset, read_dataset, read_meta
+from saber_sim.backends import Backend, run_tasks
+from saber_sim.data.io import is_dataset, iter_split, read_meta
 from saber_sim.data.presets import Preset
 from saber_sim.errors import InputMissingError, OutputExistsError, UserError
-from saber_sim.features import FrameTensors, frame_tensors
+from saber_sim.features import FEATURE_COLUMNS, FrameTensors, concat_frames, frame_tensors
 from saber_sim.jsonable import plain
 from saber_sim.models import detector_class, detector_from_checkpoint, load_checkpoint
 from saber_sim.models.base import Detector
@@ -48,9 +49,11 @@ def make_detector(
 
 
 def load_splits(data: str | Path, splits=("train", "val")) -> dict[str, FrameTensors]:
-    """Feature tensors of a dataset's splits."""
+    """Feature tensors of a dataset's splits, read (and checked) one file of whole episodes at a time."""
     dt = float(read_meta(data)["dt"])
-    return {k: frame_tensors(v, dt) for k, v in read_dataset(data, splits).items()}
+    return {
+        k: concat_frames([frame_tensors(part, dt) for part in iter_split(data, k, FEATURE_COLUMNS)]) for k in splits
+    }
 
 
 def train_run(
@@ -151,33 +154,39 @@ def train_runs(
     epochs: int | None = None,
     device: str | None = None,
     progress: bool = True,
+    backend: Backend | None = None,
 ) -> list[Path]:
     """Train every model with every seed into ``runs_dir/<model>-seed<k>``; returns the run folders.
 
     A run whose checkpoint exists is resumed (or, finished, reused) under the rules of
-    :func:`train_run`. Every model name is checked before the first run starts.
+    :func:`train_run`, so rerunning after a crash trains only what is unfinished. Every model
+    name is checked before the first run starts. The runs are independent tasks on
+    ``backend`` (:mod:`saber_sim.backends`; default: one after the other here), one CPU
+    each, or one CPU and one GPU with a CUDA ``device``; each run writes its own folder, so
+    ``runs_dir`` and ``data`` must be on storage the workers reach. A run gives the
+    checkpoint a serial run gives with the same torch thread count (one per task on Ray).
     """
     seeds = list(seeds)
     if not models or not seeds:
         raise UserError(f"need at least one model and one seed, got models {list(models)} and seeds {seeds}")
     for model in models:
         detector_class(model)
-    runs = []
-    for model in models:
-        for seed in seeds:
-            run = Path(runs_dir) / f"{model}-seed{seed}"
-            train_run(
-                model,
-                data,
-                run,
-                seed=seed,
-                epochs=epochs,
-                device=device,
-                resume=(run / CHECKPOINT).exists(),
-                progress=progress,
-            )
-            runs.append(run)
+    pairs = [(model, seed) for model in models for seed in seeds]
+    runs = [Path(runs_dir) / f"{model}-seed{seed}" for model, seed in pairs]
+    args = [(model, data, run, seed, epochs, device, progress) for run, (model, seed) in zip(runs, pairs)]
+    gpus = 1 if str(device or "cpu").startswith("cuda") else 0
+    for _ in run_tasks(_train_or_resume, args, backend or Backend(), cpus=1, gpus=gpus):
+        pass
     return runs
+
+
+def _train_or_resume(
+    model: str, data: str | Path, run: Path, seed: int, epochs: int | None, device: str | None, progress: bool
+) -> Path:
+    """One run of :func:`train_runs` (a task: resumes what a crashed attempt left)."""
+    return train_run(
+        model, data, run, seed=seed, epochs=epochs, device=device, resume=(run / CHECKPOINT).exists(), progress=progress
+    )
 
 
 def checkpoint_path(run: str | Path) -> Path:

@@ -520,7 +520,7 @@ def test_a_bug_keeps_its_traceback(tmp_path, monkeypatch):
     def bug(*args, **kwargs):
         raise ZeroDivisionError("a bug, not a user mistake")
 
-    monkeypatch.setattr(generator, "generate_tables", bug)
+    monkeypatch.setattr(generator, "shard_tables", bug)
     with pytest.raises(ZeroDivisionError):
         main(["generate", "--preset", "tiny", "--out", str(tmp_path / "ds"), "--no-progress"])
 
@@ -639,7 +639,7 @@ def test_an_interruption_is_one_line_with_status_130(tmp_path, monkeypatch, caps
     def interrupted(*args, **kwargs):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(generator, "generate_tables", interrupted)
+    monkeypatch.setattr(generator, "shard_tables", interrupted)
     assert main(["generate", "--preset", "tiny", "--out", str(tmp_path / "ds"), "--no-progress"]) == 130
     assert capsys.readouterr().err.strip() == "saber-sim generate: interrupted" and list(tmp_path.iterdir()) == []
 

@@ -5,13 +5,14 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pandas as pd
 import pytest
 
 from saber_sim.cli import main
 from saber_sim.data import generator
 from saber_sim.data.generator import generate
 from saber_sim.data.io import read_dataset
-from saber_sim.data.presets import MAAD_CLASSES, customise, get_preset
+from saber_sim.data.presets import MAAD_CLASSES, customise, get_preset, scaled
 from saber_sim.data.schema import COLUMNS
 
 SMALL = customise(
@@ -107,6 +108,9 @@ def test_interrupted_generation_leaves_nothing(tmp_path, monkeypatch):
         (["--lane-width", "0"], "lane_width"),
         (["--intensity", "0.5", "1.5"], "intensity"),
         (["--workers", "0"], "--workers"),
+        (["--scale", "0"], "--scale"),
+        (["--shard-episodes", "0"], "--shard-episodes"),
+        (["--address", "localhost:6379"], "--backend ray"),
     ],
 )
 def test_cli_bad_input_is_one_clear_line(tmp_path, capsys, argv, message):
@@ -144,3 +148,117 @@ def test_generating_data_does_not_import_torch(tmp_path):
     )
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert res.returncode == 0, res.stderr
+
+
+def test_shard_size_and_workers_do_not_change_a_byte(tmp_path):
+    generate(SMALL, 4, tmp_path / "serial", progress=False)
+    generate(SMALL, 4, tmp_path / "one", workers=2, shard_episodes=1, progress=False)
+    generate(SMALL, 4, tmp_path / "three", workers=2, shard_episodes=3, progress=False)
+    assert _files(tmp_path / "serial") == _files(tmp_path / "one") == _files(tmp_path / "three")
+
+
+def test_a_large_split_is_written_in_parts_and_read_back_equal(tmp_path, monkeypatch):
+    from saber_sim.data import layout
+    from saber_sim.data.generator import generate_tables
+    from saber_sim.data.io import iter_split
+
+    whole = generate(SMALL, 5, tmp_path / "whole", progress=False)
+    monkeypatch.setattr(layout, "PART_ROWS", 150)  # a part closes after the episode that reaches 150 rows
+    parted = generate(SMALL, 5, tmp_path / "parted", workers=2, shard_episodes=2, progress=False)
+    parts = sorted(p.name for p in (tmp_path / "parted" / "train").iterdir())
+    assert len(parts) >= 2 and parts[0] == "part-00000.parquet" and not (tmp_path / "parted" / "train.parquet").exists()
+    on_disk = {p.relative_to(tmp_path / "parted").as_posix() for p in (tmp_path / "parted").rglob("*.parquet")}
+    assert set(parted["files"]) == on_disk
+    assert parted["counts"] == whole["counts"]
+    tables = generate_tables(SMALL, 5, progress=False)
+    for split, df in read_dataset(tmp_path / "parted").items():
+        pd.testing.assert_frame_equal(df, tables[split], check_exact=True)
+        pd.testing.assert_frame_equal(df, read_dataset(tmp_path / "whole")[split], check_exact=True)
+    chunks = list(iter_split(tmp_path / "parted", "train", columns=["episode_id", "t"]))
+    assert len(chunks) == len(parts) and all(list(c.columns) == ["episode_id", "t"] for c in chunks)
+    episodes = [set(c["episode_id"]) for c in chunks]
+    assert all(not (a & b) for i, a in enumerate(episodes) for b in episodes[i + 1 :])  # whole episodes per part
+
+
+def test_maad100x_is_maad_times_100_and_scale_keeps_the_class_balance():
+    from collections import Counter
+    from dataclasses import replace
+
+    from saber_sim.data.generator import episode_tasks
+
+    assert get_preset("maad100x").id == "maad100x-v2"
+    assert replace(scaled(get_preset("maad"), 100), name="maad100x") == get_preset("maad100x")
+    tiny, tiny3 = get_preset("tiny"), scaled(get_preset("tiny"), 3)
+    base = Counter((t.split, t.behaviour) for t in episode_tasks(tiny, 0))
+    assert Counter((t.split, t.behaviour) for t in episode_tasks(tiny3, 0)) == {k: 3 * v for k, v in base.items()}
+    assert tiny3.id == "tiny+x3-v2"
+
+
+def test_cli_scale_multiplies_the_preset_before_explicit_counts(tmp_path, capsys):
+    out = tmp_path / "ds"
+    argv = ["generate", "--preset", "tiny", "--scale", "2", "--out", str(out), "--no-progress"]
+    argv += ["--train-episodes", "1", "--val-episodes", "0", "--test-normal-episodes", "0"]
+    assert main([*argv, "--behaviours", "wrong_way", "skidding"]) == 0
+    meta = json.loads((out / "meta.json").read_text())
+    assert meta["preset_name"] == "tiny+x2+custom"
+    assert meta["counts"]["test"]["episodes_per_class"] == {"skidding": 2, "wrong_way": 2}
+    assert meta["counts"]["train"]["episodes"] == 1
+
+
+def test_a_killed_worker_process_is_replaced_without_losing_or_repeating_an_episode(tmp_path):
+    import multiprocessing as mp
+    import os
+    import signal
+    import threading
+    import time
+
+    generate(SMALL, 2, tmp_path / "serial", progress=False)
+    killed: list[int] = []
+    stop = threading.Event()
+
+    def kill_a_worker() -> None:
+        while not stop.is_set() and not killed:
+            workers = mp.active_children()  # the pool's processes, children of this one
+            if workers:
+                os.kill(workers[0].pid, signal.SIGKILL)
+                killed.append(workers[0].pid)
+            time.sleep(0.05)
+
+    killer = threading.Thread(target=kill_a_worker)
+    killer.start()
+    try:
+        generate(SMALL, 2, tmp_path / "pool", workers=2, shard_episodes=1, progress=False)
+    finally:
+        stop.set()
+        killer.join()
+    assert killed
+    assert _files(tmp_path / "serial") == _files(tmp_path / "pool")
+
+
+def test_training_tensors_read_file_by_file_equal_those_of_the_whole_split(tmp_path, monkeypatch):
+    from saber_sim.data import layout
+    from saber_sim.features import frame_tensors
+    from saber_sim.training import load_splits
+
+    monkeypatch.setattr(layout, "PART_ROWS", 150)
+    generate(SMALL, 6, tmp_path / "parted", progress=False)
+    assert len(list((tmp_path / "parted" / "train").iterdir())) >= 2
+    whole = read_dataset(tmp_path / "parted", ("train", "val"))
+    for split, frames in load_splits(tmp_path / "parted").items():
+        expected = frame_tensors(whole[split], SMALL.dt)
+        for name, value in vars(expected).items():
+            np.testing.assert_array_equal(getattr(frames, name), value, err_msg=name)
+
+
+def test_concat_frames_pads_vehicle_slots_as_frame_tensors_does(tiny_dataset):
+    from saber_sim.features import concat_frames, frame_tensors
+
+    train = read_dataset(tiny_dataset, ("train",))["train"]
+    first, second = sorted(train["episode_id"].unique())[:2]
+    wide = train[train["episode_id"] == first]
+    narrow = train[(train["episode_id"] == second) & (train["vehicle_id"] == 0)]  # one vehicle only
+    joined = concat_frames([frame_tensors(wide, 0.2), frame_tensors(narrow, 0.2)])
+    expected = frame_tensors(pd.concat([wide, narrow]), 0.2)
+    assert expected.n_slots == 2 and frame_tensors(narrow, 0.2).n_slots == 1
+    for name, value in vars(expected).items():
+        np.testing.assert_array_equal(getattr(joined, name), value, err_msg=name)

@@ -1,8 +1,13 @@
-"""Generate a labelled dataset from a preset: seeded, parallel, atomic.
+"""Generate a labelled dataset from a preset: seeded, sharded over a backend, streamed to disk, atomic.
 
 Episode ``i`` draws everything (its scene, its env seed, any re-draws) from the ``i``-th
 child of ``numpy.random.SeedSequence(seed)``, so a dataset is byte-identical for the same
-seed and preset whatever the number of worker processes.
+seed and preset whatever the backend, the number of workers and the shard size.
+
+Episodes run in shards of consecutive episodes (one env per shard, built from the preset)
+through :func:`saber_sim.backends.run_tasks`; their tables come back in episode order and
+are written split by split as they arrive (:mod:`saber_sim.data.layout`), so the driver
+holds one part of a split at a time, never the dataset.
 """
 
 from __future__ import annotations
@@ -10,11 +15,11 @@ from __future__ import annotations
 import functools
 import hashlib
 import json
-import multiprocessing as mp
 import os
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass
 from importlib import metadata
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -24,15 +29,25 @@ from envs.divided_highway import DividedHighwayEnv
 from envs.layouts import NORMAL_LAYOUTS
 from policies.behaviour import IGNORE_BEFORE, Behaviour, BehaviourError, call_hook, get_behaviour
 from saber_sim.atomic import output_dir
+from saber_sim.backends import Backend, run_tasks
 from saber_sim.data.io import is_dataset
+from saber_sim.data.layout import SplitWriter
 from saber_sim.data.presets import Preset
 from saber_sim.data.recorder import Recorder
-from saber_sim.data.schema import ABNORMAL, DATASET_FORMAT, IGNORE, NORMAL, SPLITS, check_values, value_limits
+from saber_sim.data.schema import (
+    ABNORMAL,
+    DATASET_FORMAT,
+    IGNORE,
+    NORMAL,
+    SPLITS,
+    check_values,
+    empty_table,
+    value_limits,
+)
 from saber_sim.errors import UserError
 
 MAX_REDRAWS = 50
-#: worker processes allowed per CPU: more only queue for the cores and cost memory
-MAX_WORKERS_PER_CPU = 4
+SHARD_VEHICLES = 64  # vehicles x episodes per shard by default: ~1-5 s of work on one core
 
 
 @dataclass(frozen=True)
@@ -196,106 +211,145 @@ def _simulate(env: DividedHighwayEnv, preset: Preset, task: EpisodeTask, config:
     return rec.table()
 
 
-def generate_tables(preset: Preset, seed: int, workers: int = 1, progress: bool = True) -> dict[str, pd.DataFrame]:
-    """All splits as tables (no files written)."""
-    tasks = episode_tasks(preset.validate(), seed)
-    bar = tqdm(total=len(tasks), desc=f"generate {preset.id}", unit="ep", disable=not progress)
-    parts: dict[str, list[pd.DataFrame]] = {s: [] for s in SPLITS}
-    if workers <= 1:
-        results = (run_episode(preset, t) for t in tasks)
-        pool = None
-    else:
-        ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
-        pool = ctx.Pool(workers)
-        results = pool.imap(_run_star, [(preset, t) for t in tasks], chunksize=4)
+def shard_size(preset: Preset) -> int:
+    """Default episodes per shard: :data:`SHARD_VEHICLES` vehicle-episodes, at least one episode."""
+    return max(1, SHARD_VEHICLES // (2 + preset.background_vehicles))
+
+
+@dataclass(frozen=True)
+class ShardTable:
+    """Consecutive episodes of one split: their rows, concatenated, and each episode's row count."""
+
+    split: str
+    table: pd.DataFrame
+    episode_rows: tuple[int, ...]
+
+
+def run_shard(preset: Preset, tasks: tuple[EpisodeTask, ...]) -> ShardTable:
+    """Consecutive episodes of one split, simulated on one env of the preset."""
+    env = make_env(preset)
     try:
-        for task, df in zip(tasks, results):
-            parts[task.split].append(df)
-            bar.update()
+        tables = [run_episode(preset, task, env) for task in tasks]
+    finally:
+        env.close()
+    return ShardTable(tasks[0].split, pd.concat(tables, ignore_index=True), tuple(len(t) for t in tables))
+
+
+def shard_tables(
+    preset: Preset,
+    seed: int,
+    backend: Backend | None = None,
+    progress: bool = True,
+    shard_episodes: int | None = None,
+) -> Iterator[ShardTable]:
+    """The dataset's episodes in file order, simulated in shards (within a split) on ``backend``."""
+    backend = Backend() if backend is None else backend
+    tasks = episode_tasks(preset.validate(), seed)
+    size = shard_size(preset) if shard_episodes is None else shard_episodes
+    if isinstance(size, bool) or not isinstance(size, int) or size < 1:
+        raise UserError(f"--shard-episodes must be an integer >= 1, got {size!r}")
+    shards = []
+    for split in SPLITS:
+        in_split = [t for t in tasks if t.split == split]
+        shards += [tuple(in_split[i : i + size]) for i in range(0, len(in_split), size)]
+    bar = tqdm(total=len(tasks), desc=f"generate {preset.id}", unit="ep", disable=not progress)
+    try:
+        yield from run_tasks(
+            run_shard, [(preset, shard) for shard in shards], backend, on_done=lambda i: bar.update(len(shards[i]))
+        )
     finally:
         bar.close()
-        if pool is not None:
-            pool.terminate()
-    return {s: pd.concat(p, ignore_index=True) if p else _empty() for s, p in parts.items()}
 
 
-def _run_star(args) -> pd.DataFrame:
-    preset, task = args
-    return run_episode(preset, task)
-
-
-def _empty() -> pd.DataFrame:
-    from saber_sim.data.schema import empty_table
-
-    return empty_table()
+def generate_tables(
+    preset: Preset,
+    seed: int,
+    workers: int | None = None,
+    progress: bool = True,
+    backend: str = "processes",
+    address: str | None = None,
+    shard_episodes: int | None = None,
+) -> dict[str, pd.DataFrame]:
+    """All splits as tables in memory (no files written); see :func:`generate` for the arguments."""
+    parts: dict[str, list[pd.DataFrame]] = {s: [] for s in SPLITS}
+    for shard in shard_tables(preset, seed, Backend(backend, workers, address), progress, shard_episodes):
+        parts[shard.split].append(shard.table)
+    return {s: pd.concat(p, ignore_index=True) if p else empty_table() for s, p in parts.items()}
 
 
 def generate(
     preset: Preset,
     seed: int,
     out: str | os.PathLike,
-    workers: int = 1,
+    workers: int | None = None,
     overwrite: bool = False,
     progress: bool = True,
     maad: bool = False,
+    backend: str = "processes",
+    address: str | None = None,
+    shard_episodes: int | None = None,
 ) -> dict:
-    """Write ``out/{train,val,test}.parquet`` and ``out/meta.json`` (and ``out/maad/`` with ``maad``); returns the meta.
+    """Write the splits (:mod:`saber_sim.data.layout`) and ``out/meta.json`` (and ``out/maad/`` with ``maad``).
+
+    Returns the meta. ``backend`` ``processes`` (``workers`` local processes, default 1) or
+    ``ray`` (a local Ray of ``workers`` CPUs, default all, or the cluster at ``address``;
+    see :mod:`saber_sim.backends`); ``shard_episodes`` episodes per task (default
+    :func:`shard_size`). None of them changes a byte of the output.
 
     ``out`` follows the output-folder rule of :mod:`saber_sim.atomic`: an existing folder is
     refused unless ``overwrite``, and even then only a saber-sim dataset (a ``meta.json``) is
     replaced. Everything is written to a temporary folder beside ``out``, created before the
     first episode runs (so an unwritable ``out`` fails at once), and moved into place at the
-    end: an interrupted run leaves no dataset, and the next run removes its leftovers.
+    end: an interrupted run leaves no dataset, and the next run removes its leftovers. The
+    MAAD export (``maad``) reads the written splits back whole.
     """
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
         raise UserError(f"seed must be an integer >= 0, got {seed!r}")
-    check_workers(workers)
+    pool = Backend(backend, workers, address)
     preset = preset.validate()
     with output_dir(out, overwrite, is_dataset, "dataset") as tmp:
-        tables = generate_tables(preset, seed, workers, progress)
-        road = preset.road
-        for split, df in tables.items():
-            check_values(df, value_limits(road.length, road.paved_half_width), f"generated {split} split")
-        hashes = {}
-        for split, df in tables.items():
-            path = tmp / f"{split}.parquet"
-            df.to_parquet(path, index=False, engine="pyarrow", compression="zstd")
-            hashes[f"{split}.parquet"] = hashlib.sha256(path.read_bytes()).hexdigest()
-        meta = dataset_meta(preset, seed, tables, hashes)
+        limits = value_limits(preset.road.length, preset.road.paved_half_width)
+        shards = shard_tables(preset, seed, pool, progress, shard_episodes)
+        counts, hashes = write_splits(
+            tmp, shards, lambda df, split: check_values(df, limits, f"generated {split} split")
+        )
+        meta = dataset_meta(preset, seed, counts, hashes)
+        (tmp / "meta.json").write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n")
         if maad:
+            from saber_sim.data.io import read_dataset
             from saber_sim.data.maad import write_maad
 
-            write_maad(tables, tmp / "maad")
-        (tmp / "meta.json").write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n")
+            write_maad(read_dataset(tmp), tmp / "maad")
     return meta
 
 
-def check_workers(workers: int) -> None:
-    """Worker processes must be an integer from 1 to :data:`MAX_WORKERS_PER_CPU` per CPU."""
-    limit = MAX_WORKERS_PER_CPU * (os.cpu_count() or 1)
-    if isinstance(workers, bool) or not isinstance(workers, int) or not 1 <= workers <= limit:
-        raise UserError(
-            f"--workers must be an integer from 1 to {limit} ({MAX_WORKERS_PER_CPU} per CPU), got {workers!r}"
-        )
+def write_splits(
+    folder: Path, shards: Iterator[ShardTable], check: Callable[[pd.DataFrame, str], None] = lambda df, split: None
+) -> tuple[dict[str, dict], dict[str, str]]:
+    """Write every split from ``shards`` (in file order); returns the splits' counts and the files' hashes.
+
+    ``check(table, split)`` sees every table before it is written. A split is closed (its
+    last part written, its buffer freed) when the next one begins.
+    """
+    counts = {s: _Counts() for s in SPLITS}
+    writers = {s: SplitWriter(folder, s, empty_table(), check, counts[s].add) for s in SPLITS}
+    hashes: dict[str, str] = {}
+    current = None
+    for shard in shards:
+        if shard.split != current and current is not None:
+            hashes.update(writers[current].close())
+        current = shard.split
+        writers[current].add(shard.table, shard.episode_rows)
+    for writer in writers.values():
+        hashes.update(writer.close())
+    return {s: c.value for s, c in counts.items()}, hashes
 
 
-def dataset_meta(preset: Preset, seed: int, tables: dict[str, pd.DataFrame], hashes: dict[str, str]) -> dict:
-    """Full generation config, versions, counts and content hash; deliberately no timestamps."""
-    counts = {}
-    for split, df in tables.items():
-        acting = df[df["behavior"] != "normal"]
-        episodes = df.groupby("episode_id")["behavior"].agg(lambda b: next((x for x in b if x != "normal"), "normal"))
-        frame_label = _frame_labels(df)
-        counts[split] = {
-            "episodes": int(df["episode_id"].nunique()),
-            "rows": int(len(df)),
-            "episodes_per_class": {k: int(v) for k, v in episodes.value_counts().sort_index().items()},
-            "frames": {
-                name: int((frame_label == code).sum())
-                for name, code in (("normal", NORMAL), ("abnormal", ABNORMAL), ("ignore", IGNORE))
-            },
-            "acting_rows": int(len(acting)),
-        }
+def dataset_meta(preset: Preset, seed: int, counts: dict[str, dict], hashes: dict[str, str]) -> dict:
+    """Full generation config, versions, counts and content hash; deliberately no timestamps.
+
+    Nothing in it depends on the backend, the workers or the shard size.
+    """
     return {
         "format": DATASET_FORMAT,
         "preset": preset.id,
@@ -309,6 +363,46 @@ def dataset_meta(preset: Preset, seed: int, tables: dict[str, pd.DataFrame], has
         "content_hash": hashlib.sha256("".join(hashes[k] for k in sorted(hashes)).encode()).hexdigest(),
         "versions": {p: _version(p) for p in ("saber-sim", "highway-env", "gymnasium", "numpy", "pandas", "pyarrow")},
     }
+
+
+def split_counts(df: pd.DataFrame) -> dict:
+    """Episodes, rows, episodes per class, frames per label and acting rows of a table of whole episodes."""
+    acting = df[df["behavior"] != "normal"]
+    classes = acting.groupby("episode_id")["behavior"].first().value_counts().to_dict()  # an episode's acting class
+    episodes = int(df["episode_id"].nunique())
+    if episodes > len(acting["episode_id"].unique()):
+        classes["normal"] = episodes - len(acting["episode_id"].unique())
+    frame_label = _frame_labels(df)
+    return {
+        "episodes": episodes,
+        "rows": int(len(df)),
+        "episodes_per_class": {k: int(v) for k, v in sorted(classes.items())},
+        "frames": {
+            name: int((frame_label == code).sum())
+            for name, code in (("normal", NORMAL), ("abnormal", ABNORMAL), ("ignore", IGNORE))
+        },
+        "acting_rows": int(len(acting)),
+    }
+
+
+class _Counts:
+    """A split's :func:`split_counts`, summed over its tables (episodes never straddle two)."""
+
+    def __init__(self) -> None:
+        self.value = split_counts(empty_table())
+
+    def add(self, df: pd.DataFrame) -> None:
+        more, old = split_counts(df), self.value
+        classes = dict(old["episodes_per_class"])
+        for k, v in more["episodes_per_class"].items():
+            classes[k] = classes.get(k, 0) + v
+        self.value = {
+            "episodes": old["episodes"] + more["episodes"],
+            "rows": old["rows"] + more["rows"],
+            "episodes_per_class": dict(sorted(classes.items())),
+            "frames": {k: old["frames"][k] + more["frames"][k] for k in old["frames"]},
+            "acting_rows": old["acting_rows"] + more["acting_rows"],
+        }
 
 
 def _frame_labels(df: pd.DataFrame) -> np.ndarray:

@@ -1,4 +1,4 @@
-"""Read a generated dataset folder: ``{train,val,test}.parquet`` and ``meta.json``, validated.
+"""Read a generated dataset folder: its splits (:mod:`saber_sim.data.layout`) and ``meta.json``, validated.
 
 Reading checks, before any table is used: ``meta.json`` is a saber-sim dataset's (its format,
 the fields later steps use, a road geometry and step that can be built); each parquet file's
@@ -6,23 +6,39 @@ sha256 is the one ``meta.json`` records (a corrupt or edited file is refused, ev
 still parses); every row follows the schema with finite values in the ranges of
 :func:`saber_sim.data.schema.value_limits` for the dataset's road. Each problem is
 a one-line :class:`~saber_sim.errors.UserError` naming the file.
+
+A split is one file or a folder of parts; :func:`read_dataset` returns whole splits,
+:func:`iter_split` one checked file of whole episodes at a time (for splits larger than
+memory), :func:`split_dataset` a lazy pyarrow dataset over a split's files.
 """
 
 from __future__ import annotations
 
-import hashlib
 import json
 import math
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 import pandas as pd
+import pyarrow.dataset as pads
 
 from envs.road import RoadGeometry
+from saber_sim.data.layout import file_sha256, split_files
 from saber_sim.data.schema import DATASET_FORMAT, SPLITS, check_values, conform, value_limits
 from saber_sim.errors import InputMissingError, UserError, user_errors
 from saber_sim.jsonable import json_format
 
-__all__ = ["SPLITS", "DATASET_FORMAT", "read_meta", "read_dataset", "is_dataset", "dataset_geometry", "dataset_dt"]
+__all__ = [
+    "SPLITS",
+    "DATASET_FORMAT",
+    "read_meta",
+    "read_dataset",
+    "iter_split",
+    "split_dataset",
+    "is_dataset",
+    "dataset_geometry",
+    "dataset_dt",
+]
 
 #: meta.json fields later steps read, and their JSON types
 META_FIELDS: dict[str, type | tuple[type, ...]] = {
@@ -83,35 +99,57 @@ def read_dataset(folder: str | Path, splits: tuple[str, ...] = SPLITS, verify: b
     ``verify=False`` skips the sha256 comparison (for a dataset edited on purpose); the value
     checks always run.
     """
+    out = {}
+    for split in splits:
+        parts = list(iter_split(folder, split, verify=verify))
+        out[split] = parts[0] if len(parts) == 1 else conform(pd.concat(parts, ignore_index=True))
+    return out
+
+
+def iter_split(
+    folder: str | Path, split: str, columns: Sequence[str] | None = None, verify: bool = True
+) -> Iterator[pd.DataFrame]:
+    """A split's rows one file of whole episodes at a time, each file checked before it is used.
+
+    With ``columns``, only those are read (the value checks cover them); without, every
+    table is in the dataset schema.
+    """
     meta = read_meta(folder)
     road = dataset_geometry(folder)
     limits = value_limits(road.length, road.paved_half_width)
-    out = {}
-    for split in splits:
-        if split not in SPLITS:
-            raise UserError(f"unknown split {split!r}; choose from {SPLITS}")
-        path = Path(folder) / f"{split}.parquet"
-        if not path.is_file():
-            raise InputMissingError(f"{path} is missing or not a file; {REGENERATE}")
+    for path in _split_files(folder, split):
         if verify:
-            _check_hash(path, meta)
+            _check_hash(path, Path(folder), meta)
         try:
-            raw = pd.read_parquet(path)
+            raw = pd.read_parquet(path, columns=None if columns is None else list(columns))
         except Exception as err:  # pyarrow raises several types for unreadable files
             raise UserError(
                 f"{path} is not a readable parquet file ({type(err).__name__}: {err}); {REGENERATE}"
             ) from None
-        with user_errors(f"{path}: "):
-            df = conform(raw)
-        check_values(df, limits, str(path))
-        out[split] = df
-    return out
+        if columns is None:
+            with user_errors(f"{path}: "):
+                raw = conform(raw)
+        check_values(raw, {c: lim for c, lim in limits.items() if c in raw.columns}, str(path))
+        yield raw
 
 
-def _check_hash(path: Path, meta: dict) -> None:
-    expected = meta["files"].get(path.name)
-    digest = hashlib.sha256(path.read_bytes()).hexdigest()
-    if digest != expected:
+def split_dataset(folder: str | Path, split: str) -> pads.Dataset:
+    """A split as a lazy pyarrow dataset over its files in row order (unchecked: :func:`iter_split` checks)."""
+    return pads.dataset([str(f) for f in _split_files(folder, split)], format="parquet")
+
+
+def _split_files(folder: str | Path, split: str) -> list[Path]:
+    if split not in SPLITS:
+        raise UserError(f"unknown split {split!r}; choose from {SPLITS}")
+    files = split_files(folder, split)
+    if not files:
+        raise InputMissingError(f"{Path(folder) / split}.parquet is missing or not a file; {REGENERATE}")
+    return files
+
+
+def _check_hash(path: Path, folder: Path, meta: dict) -> None:
+    expected = meta["files"].get(path.relative_to(folder).as_posix())
+    if file_sha256(path) != expected:
         raise UserError(
             f"{path} does not match the sha256 in meta.json: the file is corrupt or was changed after generation; "
             f"{REGENERATE}"

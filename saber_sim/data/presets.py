@@ -9,6 +9,10 @@ the vehicle once per block and ``L_t`` then hid the lane's direction. Scenes are
 interacting vehicles, 25-127 steps at 5 Hz; its test split has 5 episodes per anomaly class
 and 25 normal ones (80 scenes, MAAD has 66), so that normal frames make up about as large a
 share as in MAAD's test split (~85 %).
+
+``maad100x-v2`` is ``maad-v2`` with every episode count times 100 (17,600 episodes, the same
+class balance and scene distributions); :func:`scaled` makes such a version of any preset.
+It starts at version 2, the lane nodes of every current preset.
 """
 
 from __future__ import annotations
@@ -24,6 +28,7 @@ from policies.driver import DriverDistribution
 from saber_sim.errors import UserError, user_errors
 
 MAAD_CLASSES: tuple[str, ...] = tuple(MAAD_CODES)
+COUNTS = ("train_episodes", "val_episodes", "test_normal_episodes", "test_per_class")  # episode counts of a preset
 
 
 @dataclass(frozen=True)
@@ -63,9 +68,7 @@ class Preset:
 
     def validate(self) -> Preset:
         """``self`` if every field is usable, else a one-line :class:`~saber_sim.errors.UserError` naming it."""
-        counts = {
-            k: getattr(self, k) for k in ("train_episodes", "val_episodes", "test_normal_episodes", "test_per_class")
-        }
+        counts = {k: getattr(self, k) for k in COUNTS}
         bad = [k for k, v in counts.items() if not _integer(v) or v < 0]
         if bad:
             raise UserError(f"episode counts must be non-negative integers, got {bad} = {[counts[k] for k in bad]}")
@@ -162,6 +165,15 @@ PRESETS: dict[str, Preset] = {
             background_range=600.0,
         ),
         Preset("maad4x", 2, train_episodes=320, val_episodes=64, test_normal_episodes=100, test_per_class=20),
+        Preset(
+            "maad100x",
+            2,
+            train_episodes=8000,
+            val_episodes=1600,
+            test_normal_episodes=2500,
+            test_per_class=500,
+            duration_scale=0.75,
+        ),
     )
 }
 #: unversioned names resolve to the latest version
@@ -181,6 +193,17 @@ def _pair(name: str, value) -> tuple[float, float]:
     if not isinstance(value, (tuple, list)) or len(value) != 2 or not all(map(_finite, value)):
         raise UserError(f"{name} must be a (low, high) pair of finite numbers, got {value!r}")
     return float(value[0]), float(value[1])
+
+
+def scaled(preset: Preset, factor: int) -> Preset:
+    """``preset`` with every episode count times ``factor``: the same class balance, ``factor`` times the episodes.
+
+    Named ``<name>+x<factor>``, so it is never mistaken for a frozen preset.
+    """
+    if not _integer(factor) or factor < 1:
+        raise UserError(f"--scale must be an integer >= 1, got {factor!r}")
+    counts = {k: getattr(preset, k) * factor for k in COUNTS}
+    return replace(preset, name=f"{preset.name}+x{factor}", **counts).validate()
 
 
 def preset_from_config(config: dict) -> Preset:
