@@ -19,6 +19,7 @@ _LAZY: dict[str, str] = {
     "rae-recon": "saber_sim.models.rae_recon:RAERecon",
     "stgae": "saber_sim.models.stgae:STGAE",
     "stgae-kde": "saber_sim.models.stgae:STGAEKDE",
+    "stgae-kde-per-step": "saber_sim.models.stgae:STGAEKDEPerStep",
 }
 
 

@@ -53,6 +53,7 @@ from saber_sim.models.base import Detector
 #: ``on_epoch_end(epoch, train_loss, val_loss)``; epoch counts from 0, val_loss is None without val
 EpochCallback = Callable[[int, float, float | None], None]
 OPTIMIZERS = ("adam", "sgd")
+KEEP = ("best", "last")
 
 
 @dataclass
@@ -79,6 +80,8 @@ class TrainConfig:
     lr_gamma: float = 0.1  #: StepLR decay factor (torch's default)
     #: stop after this many epochs without a better validation loss (None: run all epochs)
     patience: int | None = 50
+    #: weights kept after training: "best" (lowest validation loss, else train loss) or "last" (last finished epoch)
+    keep: str = "best"
     seed: int = 0
     device: str = "cpu"  #: "cpu", "cuda" or "cuda:<i>"
     num_threads: int | None = None  #: torch CPU threads, process-wide, set on construction (None: keep)
@@ -92,6 +95,8 @@ class TrainConfig:
             raise ValueError(
                 f"momentum must be >= 0 and is for optimizer='sgd' only, got {self.momentum} with {self.optimizer!r}"
             )
+        if self.keep not in KEEP:
+            raise ValueError(f"keep must be one of {KEEP}, got {self.keep!r}")
         if self.lr_step is not None and self.lr_step < 1:
             raise ValueError(f"lr_step must be >= 1 epoch or None, got {self.lr_step}")
         if not 0.0 < self.lr_gamma <= 1.0:
@@ -196,7 +201,8 @@ class TorchDetector(Detector):
         on_epoch_end: EpochCallback | None = None,
         resume: dict[str, Any] | None = None,
     ) -> None:
-        """Train, keeping the weights of the lowest validation loss (train loss without ``val``).
+        """Train, keeping the weights of the lowest validation loss (train loss without ``val``), or
+        of the last epoch with ``TrainConfig.keep = "last"``.
 
         ``resume`` is a :meth:`training_state` dict; ``on_epoch_end`` runs after every epoch. A
         non-finite training loss (a diverging optimiser) ends training like early stopping, with
@@ -225,7 +231,7 @@ class TorchDetector(Detector):
                 self.history.append([train_loss, None])
                 warnings.warn(
                     f"{self.name}: non-finite training loss in epoch {epoch + 1}; training stops there "
-                    f"and keeps the weights of the best epoch so far",
+                    f"and keeps the weights of the {'last finished' if cfg.keep == 'last' else 'best'} epoch so far",
                     RuntimeWarning,
                     stacklevel=2,
                 )
@@ -238,6 +244,8 @@ class TorchDetector(Detector):
                 prog.best_loss, prog.best_state, prog.bad_epochs = monitored, self._weights(), 0
             else:
                 prog.bad_epochs += 1
+            if cfg.keep == "last":
+                prog.best_state = self._weights()
             prog.epoch = epoch + 1
             self.history.append([train_loss, val_loss])
             bar.set_postfix(loss=f"{train_loss:.4g}", val="-" if val_loss is None else f"{val_loss:.4g}")
