@@ -537,3 +537,24 @@ def test_a_checkpoint_of_the_earlier_pipeline_is_refused(stgae_kde):
     del config["model"]["layout"]
     with pytest.raises(ValueError, match="earlier STGAE pipeline"):
         STGAEKDE.from_config(config)
+
+
+def test_kde_pruning_keeps_the_full_sum_near_and_far_from_the_data():
+    """Boxes of points too far to matter are skipped; the log density still equals the sum over
+    every training point, for queries inside the clusters, between them and far outside."""
+    from scipy.special import logsumexp
+
+    from saber_sim.models.kde import GaussianKDE
+
+    rng = np.random.default_rng(0)
+    centres = rng.normal(0.0, 3.0, (4, 5))
+    points = np.concatenate([c + rng.normal(0.0, 0.3, (500, 5)) for c in centres])
+    points = np.concatenate([points, points[:50]])  # repeated points count twice
+    queries = np.concatenate([points[::40] + 0.01, rng.normal(0.0, 3.0, (40, 5)), centres[:2] + 40.0])
+    h = 0.05
+    kde = GaussianKDE(h).fit(points)
+    d2 = ((queries[:, None, :] - points[None]) ** 2).sum(-1)
+    expected = logsumexp(-d2 / (2 * h * h), axis=1) - np.log(len(points)) - 2.5 * np.log(2 * np.pi * h * h)
+    got = kde.score_samples(queries)
+    np.testing.assert_allclose(got, expected, rtol=1e-12, atol=1e-9)
+    assert got[-1] < -1e5  # far outside: an exact, finite log density

@@ -42,8 +42,8 @@ The defaults reproduce MAAD's public pipeline (``models/stgae.py``, ``src/utils.
   0.04419) over the codes of every training window (eval mode) scores a code by its negative
   log density.
 
-Where the code departs from MAAD's: the KDE is evaluated exactly (:class:`GaussianKDE`), not by
-scikit-learn's tree bounds, which are inexact far from the data (the same density otherwise);
+Where the code departs from MAAD's: the KDE's log density is exact (:class:`~saber_sim.models.kde.GaussianKDE`),
+not bounded by scikit-learn's tree, which is inexact far from the data (the same density otherwise);
 windows are batched, with padded agent slots: present agents are moved to the front of each
 window (MAAD's windows hold only the agents present throughout, in ascending id order) and
 absent slots are zeroed after every layer, so they act as the convolutions' zero padding and
@@ -67,6 +67,7 @@ import torch
 from torch import Tensor, nn
 
 from saber_sim.features import FrameTensors, scatter_window_scores, window_starts
+from saber_sim.models.kde import GaussianKDE
 from saber_sim.models.torch_base import ModelConfig, TorchDetector, TrainConfig, WindowTensors, to_tensors
 
 #: smallest displacement difference that gets an edge weight 1/||dp_h - dp_k|| [m]
@@ -329,52 +330,6 @@ class STGAEKDEConfig(STGAENetConfig):
 @dataclass
 class STGAEKDEPerStepConfig(STGAEKDEConfig):
     layout: str = "per-step"
-
-
-class GaussianKDE:
-    """Gaussian kernel density estimate, evaluated exactly over every training point.
-
-    The same estimator as scikit-learn's ``KernelDensity(kernel="gaussian")``, which MAAD used,
-    but without its tree bounds: those misestimate the log density of points far from the
-    data (scikit-learn issues #7492 and #27186; measured here up to 59 nats off on STGAE
-    codes), which is exactly where an anomaly score lives. Identical points are held
-    once with their count as weight, which leaves the density unchanged.
-    """
-
-    #: query x training-point pairs per chunk of the distance matrix (float64: 32 MiB)
-    PAIRS_PER_CHUNK = 1 << 22
-
-    def __init__(self, bandwidth: float) -> None:
-        if bandwidth <= 0:
-            raise ValueError(f"bandwidth must be > 0, got {bandwidth}")
-        self.bandwidth = bandwidth
-        self.points_: Tensor | None = None  #: (M', d) float64 distinct training points
-        self.log_weights_: Tensor | None = None  #: (M',) log counts
-        self.log_norm_: float = 0.0
-
-    def fit(self, points: np.ndarray) -> GaussianKDE:
-        """Fit on ``points`` (M, d)."""
-        unique, counts = np.unique(np.asarray(points, np.float64), axis=0, return_counts=True)
-        self.points_ = torch.from_numpy(unique)
-        self.log_weights_ = torch.from_numpy(np.log(counts.astype(np.float64)))
-        d = unique.shape[1]
-        self.log_norm_ = math.log(counts.sum()) + d / 2 * math.log(2 * math.pi * self.bandwidth**2)
-        return self
-
-    def score_samples(self, queries: np.ndarray) -> np.ndarray:
-        """Log density at each row of ``queries`` (Q, d) -> (Q,)."""
-        if self.points_ is None:
-            raise RuntimeError("GaussianKDE: call fit() first")
-        # overlapping windows repeat codes: evaluate each distinct query once
-        unique, inverse = np.unique(np.asarray(queries, np.float64), axis=0, return_inverse=True)
-        chunk = max(1, self.PAIRS_PER_CHUNK // len(self.points_))
-        scale = -0.5 / self.bandwidth**2
-        out = [
-            torch.logsumexp(torch.cdist(q, self.points_).square() * scale + self.log_weights_, dim=1)
-            for q in torch.from_numpy(unique).split(chunk)
-        ]
-        log_density = torch.cat(out).numpy() - self.log_norm_
-        return log_density[inverse.reshape(-1)]
 
 
 class _STGAEBase(TorchDetector):
