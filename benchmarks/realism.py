@@ -1,9 +1,28 @@
-"""Realism statistics of the normal training distribution (the figures behind the presets).
+"""Realism statistics of a dataset's normal driving, and what they mean for displacement-only detectors.
 
-    python benchmarks/realism.py --data data/maad [--split train]
+    python benchmarks/realism.py --data data/maad [--split train] [--scores out/quality/scores.parquet]
 
-Prints the speed spread, lateral lane-keeping spread (SDLP), lane-change rate, the hardest
-braking and the time-headway distribution of followers, for comparison with naturalistic highway data.
+Prints, for the normal split:
+
+- driver statistics: speed spread between and within drivers, lateral lane-keeping spread
+  (SDLP), lane-change rate, hardest braking, time headways of followers;
+- scene structure: the share of scenes whose two vehicles travel east, west or in opposite
+  directions, and the share of frames with an opposite-direction pair;
+- per-step displacements [m per step]: their length, its spread between drivers and within a
+  driver, the lateral step and the step-to-step change (what a constant-velocity model misses);
+- the relative displacement ``||dp_h - dp_k||`` of the pair, the quantity STGAE's graph operator
+  is built from (edge weight ``1 / ||dp_h - dp_k||``), for same- and opposite-direction pairs.
+
+For the test split: per anomaly class, the acting vehicle's own motion on its abnormal frames
+(median lateral step and step-to-step change, the share of frames smoother than 90 % of normal
+driving and the share beyond its 99.5th percentile), against the normal split's: what a
+detector that sees displacements only (CVM, STGAE, STGAE-KDE: no positions, no lanes) has to
+tell an anomaly from normal driving.
+
+With ``--scores`` (an evaluation's ``scores.parquet``): per class, each model's AUROC here
+(mean ± std over seeds) beside MAAD's Table 3 figures for CVM and STGAE-KDE (the SABeR-VAE
+paper, Appendix), and each class's AUROC against the normal frames of same-direction scenes
+only and of opposite-direction scenes only.
 """
 
 from __future__ import annotations
@@ -12,10 +31,46 @@ import argparse
 
 import numpy as np
 import pandas as pd
+from sklearn.metrics import roc_auc_score
 
 from saber_sim.data.io import dataset_dt, dataset_geometry, read_dataset
+from saber_sim.data.schema import ABNORMAL, NORMAL
+from saber_sim.metrics import class_order
+
+#: MAAD's Table 3 (SABeR-VAE paper, Appendix B; STGAE-KDE's figures from Wiederer et al.): AUROC [%] per class
+MAAD_TABLE3 = {
+    "cvm": {
+        "aggressive_overtaking": 91.8,
+        "pushing_aside": 91.5,
+        "right_spreading": 87.7,
+        "left_spreading": 90.9,
+        "tailgating": 77.2,
+        "thwarting": 98.1,
+        "off_road": 88.7,
+        "staggering": 86.9,
+        "skidding": 96.9,
+        "wrong_way": 63.2,
+        "aggressive_reeving": 96.7,
+    },
+    "stgae-kde": {
+        "aggressive_overtaking": 93.2,
+        "pushing_aside": 90.4,
+        "right_spreading": 96.2,
+        "left_spreading": 96.6,
+        "tailgating": 84.9,
+        "thwarting": 81.6,
+        "off_road": 98.2,
+        "staggering": 96.0,
+        "skidding": 99.7,
+        "wrong_way": 73.2,
+        "aggressive_reeving": 94.6,
+    },
+}
+MAAD_TABLE1_AUROC = {"cvm": 83.1, "stgae-kde": 86.3}  #: [%] MAAD's Table 1
+ENVELOPE_QUANTILE = 0.995  #: normal envelope of a vehicle's own motion
 
 
+# -- driver statistics ----------------------------------------------------------------------
 def lane_offsets(df: pd.DataFrame, geometry) -> np.ndarray:
     """Signed distance [m] of each row to its lane centre."""
     centre = np.sign(df["y"]) * (geometry.divider_width / 2 + geometry.lane_width * (df["lane_id"] + 0.5))
@@ -46,14 +101,7 @@ def time_headways(df: pd.DataFrame) -> np.ndarray:
     return np.asarray(out)
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--data", required=True)
-    ap.add_argument("--split", default="train")
-    args = ap.parse_args()
-    df = read_dataset(args.data, (args.split,))[args.split]
-    geometry = dataset_geometry(args.data)
-    dt = dataset_dt(args.data)
+def print_driver_statistics(df: pd.DataFrame, geometry, dt: float) -> None:
     per_vehicle = df.groupby(["episode_id", "vehicle_id"])["speed"].mean()
     off = lane_offsets(df, geometry)
     sdlp = df.assign(off=off).groupby(["episode_id", "vehicle_id"])["off"].std().mean()
@@ -77,6 +125,174 @@ def main() -> None:
             f"time headway of followers (<100 m): n={len(th)}, p10/median/p90 = {q[0]:.2f}/{q[1]:.2f}/{q[2]:.2f} s, "
             f"share below 0.8 s: {100 * (th < 0.8).mean():.1f} %"
         )
+
+
+# -- scene structure and displacements --------------------------------------------------------
+def with_steps(df: pd.DataFrame, dt: float) -> pd.DataFrame:
+    """Rows sorted by vehicle and step, with the step ``dx, dy`` [m] (velocity times dt), its length
+    ``step``, the step-to-step change ``jerk_x, jerk_y`` [m per step] and the travel ``direction`` (+1 east)."""
+    df = df.sort_values(["episode_id", "vehicle_id", "t"]).reset_index(drop=True)
+    df["dx"], df["dy"] = df["vx"] * dt, df["vy"] * dt
+    df["step"] = np.hypot(df["dx"], df["dy"])
+    g = df.groupby(["episode_id", "vehicle_id"])
+    df["jerk_x"], df["jerk_y"] = g["dx"].diff(), g["dy"].diff()
+    df["direction"] = np.sign(g["vx"].transform("mean")).astype(int)
+    return df
+
+
+def scene_kinds(df: pd.DataFrame) -> pd.Series:
+    """Per episode: "opposite" if its vehicles travel in both directions, else "eastbound" or "westbound"."""
+    d = df.groupby("episode_id")["direction"].agg(["min", "max"])
+    kind = np.where(d["min"] != d["max"], "opposite", np.where(d["max"] > 0, "eastbound", "westbound"))
+    return pd.Series(kind, index=d.index, name="scene")
+
+
+def pair_relative_steps(df: pd.DataFrame) -> pd.DataFrame:
+    """``||dp_h - dp_k||`` [m] of every frame with exactly two vehicles, and whether they travel oppositely."""
+    two = df.groupby(["episode_id", "t"]).filter(lambda f: len(f) == 2)
+    g = two.sort_values("vehicle_id").groupby(["episode_id", "t"])
+    first, last = g.first(), g.last()
+    rel = np.hypot(first["dx"] - last["dx"], first["dy"] - last["dy"])
+    return pd.DataFrame({"relative_step": rel, "opposite": first["direction"] != last["direction"]})
+
+
+def print_scene_statistics(df: pd.DataFrame) -> None:
+    kinds = scene_kinds(df)
+    shares = kinds.value_counts(normalize=True).reindex(["eastbound", "westbound", "opposite"], fill_value=0.0)
+    print("scenes: " + ", ".join(f"{k} {100 * v:.0f} %" for k, v in shares.items()) + f" (of {len(kinds)})")
+    pair = pair_relative_steps(df)
+    print(f"frames with an opposite-direction pair: {100 * pair['opposite'].mean():.0f} % of two-vehicle frames")
+    s = df.groupby(["episode_id", "vehicle_id"])["step"]
+    print(
+        f"per-step displacement: mean length {df['step'].mean():.2f} m, spread between drivers "
+        f"{s.mean().std():.3f} m, within a driver {s.std().mean():.3f} m; lateral step std "
+        f"{df['dy'].std():.3f} m; step-to-step change std (x, y) {df['jerk_x'].std():.4f}, "
+        f"{df['jerk_y'].std():.4f} m"
+    )
+    for opposite, part in pair.groupby("opposite"):
+        q = np.quantile(part["relative_step"], [0.1, 0.5, 0.9])
+        w = 1.0 / np.maximum(q, 1e-6)
+        print(
+            f"relative displacement of {'opposite' if opposite else 'same'}-direction pairs: p10/median/p90 "
+            f"{q[0]:.2f}/{q[1]:.2f}/{q[2]:.2f} m (edge weight w / (1 + w) at the median {w[1] / (1 + w[1]):.2f})"
+        )
+
+
+# -- what a displacement-only detector can see --------------------------------------------------
+def own_motion(rows: pd.DataFrame) -> pd.DataFrame:
+    """|lateral step| and the length of the step-to-step change [m] of each row (NaN on a track's first row)."""
+    return pd.DataFrame({"lateral": rows["dy"].abs(), "change": np.hypot(rows["jerk_x"], rows["jerk_y"])})
+
+
+def acting_motion(test: pd.DataFrame, normal: pd.DataFrame) -> pd.DataFrame:
+    """Per class, the acting vehicle's own motion on its abnormal frames against normal driving: median
+    |lateral step| and step change, the share of frames smoother than the normal 10th percentile in both,
+    and the share beyond the normal ``ENVELOPE_QUANTILE`` in either."""
+    ref = own_motion(normal).dropna()
+    low, high = ref.quantile(0.1), ref.quantile(ENVELOPE_QUANTILE)
+    acting = test[(test["label"] == ABNORMAL) & (test["behavior"] != "normal")]
+    m = own_motion(acting).assign(behavior=acting["behavior"]).dropna()
+    m["smoother"] = (m["lateral"] < low["lateral"]) & (m["change"] < low["change"])
+    m["beyond"] = (m["lateral"] > high["lateral"]) | (m["change"] > high["change"])
+    out = m.groupby("behavior").agg(
+        frames=("lateral", "size"),
+        lateral=("lateral", "median"),
+        change=("change", "median"),
+        smoother=("smoother", "mean"),
+        beyond=("beyond", "mean"),
+    )
+    normal_row = pd.DataFrame(
+        {"frames": len(ref), "lateral": ref["lateral"].median(), "change": ref["change"].median()}, index=["normal"]
+    )
+    return pd.concat([normal_row, out.loc[class_order(out.index)]])
+
+
+def print_acting_motion(table: pd.DataFrame) -> None:
+    print(
+        "\n== the acting vehicle's own motion on abnormal test frames (normal: every vehicle-step of the normal "
+        f"split); smoother: below the normal p10 in both; beyond: above the normal p{100 * ENVELOPE_QUANTILE:g} "
+        "in either\n"
+    )
+    print("| class | vehicle-steps | median lateral step [m] | median step change [m] | smoother | beyond |")
+    print("|---|---|---|---|---|---|")
+    for cls, r in table.iterrows():
+        shares = "| | |" if cls == "normal" else f"| {100 * r['smoother']:.0f} % | {100 * r['beyond']:.0f} % |"
+        print(f"| {cls} | {int(r['frames'])} | {r['lateral']:.4f} | {r['change']:.4f} {shares}")
+
+
+# -- detectors here against MAAD's Table 3 ---------------------------------------------------
+def class_aurocs(scores: pd.DataFrame, kinds: pd.Series) -> pd.DataFrame:
+    """AUROC per (model, seed, class) against all normal frames, and against the normal frames of
+    same-direction and of opposite-direction scenes only."""
+    scores = scores[np.isfinite(scores["score"])].merge(kinds, left_on="episode_id", right_index=True)
+    rows = []
+    for (model, seed), run in scores.groupby(["model", "seed"]):
+        normal = run[run["label"] == NORMAL]
+        pools = {
+            "all": normal,
+            "same": normal[normal["scene"] != "opposite"],
+            "opposite": normal[normal["scene"] == "opposite"],
+        }
+        for cls, part in run[run["label"] == ABNORMAL].groupby("behavior"):
+            row = {"model": model, "seed": seed, "group": cls}
+            for name, pool in pools.items():
+                y = np.r_[np.zeros(len(pool)), np.ones(len(part))]
+                row[name] = 100 * roc_auc_score(y, np.r_[pool["score"], part["score"]]) if len(pool) else np.nan
+            rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def print_detector_tables(per_class: pd.DataFrame) -> None:
+    stats = per_class.groupby(["model", "group"])[["all", "same", "opposite"]].agg(["mean", "std"])
+    models = list(pd.unique(per_class["model"]))
+
+    def cell(model: str, cls: str, col: str) -> str:
+        if (model, cls) not in stats.index:
+            return "n/a"
+        m, s = stats.loc[(model, cls), (col, "mean")], stats.loc[(model, cls), (col, "std")]
+        return f"{m:.1f}" if not np.isfinite(s) else f"{m:.1f} ± {s:.1f}"
+
+    classes = class_order(per_class["group"])
+    head = ["class"]
+    for model in models:
+        head.append(f"{model} here")
+        if model in MAAD_TABLE3:
+            head.append(f"{model} MAAD")
+    print("\nAUROC [%] per class against all normal frames, here and in MAAD's Table 3:\n")
+    print("| " + " | ".join(head) + " |\n|" + "---|" * len(head))
+    for cls in classes:
+        cells = [cls]
+        for model in models:
+            cells.append(cell(model, cls, "all"))
+            if model in MAAD_TABLE3:
+                cells.append(f"{MAAD_TABLE3[model][cls]:.1f}")
+        print("| " + " | ".join(cells) + " |")
+    print("\nAUROC [%] per class against the normal frames of same-direction / opposite-direction scenes only:\n")
+    head = ["class"] + [f"{m} same / opposite" for m in models]
+    print("| " + " | ".join(head) + " |\n|" + "---|" * len(head))
+    for cls in classes:
+        print(
+            "| " + " | ".join([cls] + [f"{cell(m, cls, 'same')} / {cell(m, cls, 'opposite')}" for m in models]) + " |"
+        )
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--data", required=True)
+    ap.add_argument("--split", default="train", help="the normal split to describe")
+    ap.add_argument("--scores", help="an evaluation's scores.parquet: per-class AUROC here against MAAD's")
+    args = ap.parse_args()
+    tables = read_dataset(args.data, (args.split, "test"))
+    dt = dataset_dt(args.data)
+    normal = with_steps(tables[args.split], dt)
+    test = with_steps(tables["test"], dt)
+    print(f"== {args.split} split (normal driving)")
+    print_driver_statistics(normal, dataset_geometry(args.data), dt)
+    print_scene_statistics(normal)
+    print_acting_motion(acting_motion(test, normal))
+    if args.scores:
+        scores = pd.read_parquet(args.scores)
+        print_detector_tables(class_aurocs(scores, scene_kinds(test)))
 
 
 if __name__ == "__main__":
