@@ -11,6 +11,8 @@ must apply, else the script stops and names it):
 - ``.cuda()`` removed from ``train_stgae.py`` and ``test_stgae.py`` (CPU), and the checkpoint
   loaded with ``map_location="cpu"``;
 - ``nx.from_numpy_matrix`` -> ``nx.from_numpy_array`` in ``src/utils.py`` (removed in networkx 3.0);
+- ``int(seg["seq_id"][0])`` -> ``int(seg["seq_id"][0, 0])`` in ``src/evaluation.py`` (numpy 2 refuses
+  ``int()`` of a one-element 1-d array);
 - ``config_stgae_train.yaml``: ``num_epochs`` set to ``--epochs`` (published: 250), nothing else.
 
 ``datasets/maad`` in the copy links to the export (``DATA/maad``). MAAD's scripts run with
@@ -54,7 +56,7 @@ import torch
 
 from policies.behaviour import MAAD_CODES
 from saber_sim.data.io import read_dataset, read_meta
-from saber_sim.evaluation import evaluate
+from saber_sim.evaluation import evaluate, plain
 from saber_sim.features import frame_tensors, gather
 from saber_sim.metrics import frame_table, to_markdown
 from saber_sim.models.kde import GaussianKDE
@@ -67,6 +69,7 @@ CODE_FILES += ("test_one_class.py", "test_linear_model.py")
 #: file -> (old, new) replacements applied to the scratch copy; every one must match
 PATCHES = {
     "src/utils.py": [("nx.from_numpy_matrix(", "nx.from_numpy_array(")],
+    "src/evaluation.py": [('int(seg["seq_id"][0])', 'int(seg["seq_id"][0, 0])')],
     "train_stgae.py": [(".cuda()", "")],
     "test_stgae.py": [
         (".cuda()", ""),
@@ -460,7 +463,7 @@ def main() -> None:
     print(text)
     (args.out / "maad_reference.md").write_text(text)
     (args.out / "maad_reference.json").write_text(
-        json.dumps({"state": state, "equivalence": diffs, "maad_own_metrics": own, **result["report"]}, indent=2)
+        json.dumps(plain({"state": state, "equivalence": diffs, "maad_own_metrics": own, **result["report"]}), indent=2)
     )
 
 
