@@ -32,7 +32,9 @@ Steps (finished ones are reused from OUT):
    ``test_one_class.py``, scikit-learn's tree KDE, slow and inexact far from the data), and
    ``test_linear_model.py`` (CVM). If MAAD's SGD turns non-finite, the last epoch whose loss and
    weights are finite is tested (saber-sim stops there too) and the output says so.
-3. saber-sim: ``stgae-kde`` (same epochs and seed) and ``cvm`` on the dataset's train split.
+3. saber-sim: ``stgae-kde`` (same epochs and seed) and ``cvm`` on the dataset's train split, in
+   ``OUT/runs/<model>-seed<k>`` (a finished run there, e.g. one of ``evaluate --models`` with the
+   same epochs and seed, is reused).
 4. All runs through saber-sim's metrics (MAAD's frame scores joined to the dataset's frame
    labels, checked against MAAD's), printed side by side as Table 1 and Table 3, with MAAD's own
    metric values beside; written to ``OUT/maad_reference.md`` and ``.json``.
@@ -384,7 +386,7 @@ def saber_runs(data: Path, out: Path, epochs: int, seed: int) -> list[Path]:
     """saber-sim's stgae-kde (``epochs``, ``seed``) and cvm run folders, trained unless finished."""
     runs = []
     for name in ("stgae-kde", "cvm"):
-        run = out / f"{name}_seed{seed}"
+        run = out / f"{name}-seed{seed}"
         train_run(name, data, run, seed=seed, epochs=epochs if name != "cvm" else None, resume=run.exists())
         runs.append(run)
     return runs

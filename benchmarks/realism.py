@@ -213,11 +213,20 @@ def print_acting_motion(table: pd.DataFrame) -> None:
         f"split); smoother: below the normal p10 in both; beyond: above the normal p{100 * ENVELOPE_QUANTILE:g} "
         "in either\n"
     )
-    print("| class | vehicle-steps | median lateral step [m] | median step change [m] | smoother | beyond |")
-    print("|---|---|---|---|---|---|")
+    print(
+        "| class | vehicle-steps | share of abnormal frames | median lateral step [m] | median step change [m] "
+        "| smoother | beyond |"
+    )
+    print("|---|---|---|---|---|---|---|")
+    abnormal = table["frames"].drop("normal").sum()
     for cls, r in table.iterrows():
-        shares = "| | |" if cls == "normal" else f"| {100 * r['smoother']:.0f} % | {100 * r['beyond']:.0f} % |"
-        print(f"| {cls} | {int(r['frames'])} | {r['lateral']:.4f} | {r['change']:.4f} {shares}")
+        if cls == "normal":
+            print(f"| normal | {int(r['frames'])} | | {r['lateral']:.4f} | {r['change']:.4f} | | |")
+            continue
+        print(
+            f"| {cls} | {int(r['frames'])} | {100 * r['frames'] / abnormal:.0f} % | {r['lateral']:.4f} "
+            f"| {r['change']:.4f} | {100 * r['smoother']:.0f} % | {100 * r['beyond']:.0f} % |"
+        )
 
 
 # -- detectors here against MAAD's Table 3 ---------------------------------------------------
