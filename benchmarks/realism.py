@@ -22,7 +22,8 @@ tell an anomaly from normal driving.
 With ``--scores`` (an evaluation's ``scores.parquet``): per class, each model's AUROC here
 (mean ± std over seeds) beside MAAD's Table 3 figures for CVM and STGAE-KDE (the SABeR-VAE
 paper, Appendix), and each class's AUROC against the normal frames of same-direction scenes
-only and of opposite-direction scenes only.
+only and of opposite-direction scenes only; and the frame-pooled AUROC without the classes
+that hold the most abnormal frames here, and with every class weighted equally.
 """
 
 from __future__ import annotations
@@ -251,6 +252,37 @@ def class_aurocs(scores: pd.DataFrame, kinds: pd.Series) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
+def pooled_aurocs(scores: pd.DataFrame, drop: tuple[str, ...] = ("wrong_way", "tailgating")) -> pd.DataFrame:
+    """Frame-pooled AUROC [%] per (model, seed): over every class, without each class of ``drop`` and
+    without all of them, and with every class weighted equally (weights 1 / its abnormal frames)."""
+    rows = []
+    for (model, seed), run in scores[np.isfinite(scores["score"])].groupby(["model", "seed"]):
+        run = run[run["label"].isin((NORMAL, ABNORMAL))]
+        y, s, cls = (run["label"] == ABNORMAL).to_numpy(int), run["score"].to_numpy(), run["behavior"].to_numpy()
+        row = {"model": model, "seed": seed, "all": 100 * roc_auc_score(y, s)}
+        for name, out in [*((f"without {c}", (c,)) for c in drop), ("without " + " and ".join(drop), drop)]:
+            keep = ~np.isin(cls, out) | (y == 0)
+            row[name] = 100 * roc_auc_score(y[keep], s[keep])
+        counts = pd.Series(cls[y == 1]).value_counts()
+        weight = np.where(y == 1, 1.0 / counts.reindex(cls).fillna(1.0).to_numpy(), 1.0 / max(1, (y == 0).sum()))
+        row["classes weighted equally"] = 100 * roc_auc_score(y, s, sample_weight=weight)
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def print_pooled(pooled: pd.DataFrame) -> None:
+    cols = [c for c in pooled.columns if c not in ("model", "seed")]
+    stats = pooled.groupby("model", sort=False)[cols].agg(["mean", "std"])
+    print("\nFrame-pooled AUROC [%] and how the class mix moves it:\n")
+    print("| model | " + " | ".join(cols) + " |\n|" + "---|" * (len(cols) + 1))
+    for model, r in stats.iterrows():
+        cells = [
+            f"{r[(c, 'mean')]:.1f}" + (f" ± {r[(c, 'std')]:.1f}" if np.isfinite(r[(c, "std")]) else "") for c in cols
+        ]
+        print(f"| {model} | " + " | ".join(cells) + " |")
+    print("(MAAD's Table 1: " + ", ".join(f"{m} {v}" for m, v in MAAD_TABLE1_AUROC.items()) + ")")
+
+
 def print_detector_tables(per_class: pd.DataFrame) -> None:
     stats = per_class.groupby(["model", "group"])[["all", "same", "opposite"]].agg(["mean", "std"])
     models = list(pd.unique(per_class["model"]))
@@ -301,6 +333,7 @@ def main() -> None:
     print_acting_motion(acting_motion(test, normal))
     if args.scores:
         scores = pd.read_parquet(args.scores)
+        print_pooled(pooled_aurocs(scores))
         print_detector_tables(class_aurocs(scores, scene_kinds(test)))
 
 
