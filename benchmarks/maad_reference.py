@@ -56,7 +56,6 @@ import numpy as np
 import pandas as pd
 import torch
 
-from policies.behaviour import MAAD_CODES
 from saber_sim.data.io import read_dataset, read_meta
 from saber_sim.evaluation import evaluate, plain
 from saber_sim.features import frame_tensors, gather
@@ -93,7 +92,6 @@ KEY_MAP = {
     **{f"prelus.{k}": f"prelus.{k}" for k in range(4)},
 }
 BANDWIDTH = STGAEKDEConfig().bandwidth
-MAAD_NAMES = {code: name for name, code in MAAD_CODES.items()}
 
 
 # -- the scratch copy ---------------------------------------------------------------------
@@ -181,7 +179,9 @@ def maad_pipeline(code: Path, python: str, epochs: int, seed: int, kde: str, sta
             state[key] = new_dir(run, before).name
             _save_state(code, state)
     if f"kde_{kde}" not in state:
-        state[f"kde_{kde}"] = (kde_exact if kde == "exact" else kde_sklearn)(code, python, run, state, seed)
+        state[f"kde_{kde}"] = (
+            kde_exact(code, run, state) if kde == "exact" else kde_sklearn(code, python, run, state, seed)
+        )
         _save_state(code, state)
     if "cvm" not in state:
         before = set(os.listdir(exp))
@@ -204,7 +204,7 @@ def choose_checkpoint(run: Path, epochs: int) -> dict:
     raise SystemExit(f"{run}: no epoch with a finite loss and finite weights")
 
 
-def kde_exact(code: Path, python: str, run: Path, state: dict, seed: int) -> str:
+def kde_exact(code: Path, run: Path, state: dict) -> str:
     """An exact KDE over MAAD's exported codes, scored and evaluated with MAAD's own functions."""
     utils, evaluation = import_maad(code, "src.utils", "src.evaluation")
     train = utils.load_prediction_data(run / state["features_train"] / "prediction_data.pkl")
