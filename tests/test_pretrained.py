@@ -69,7 +69,16 @@ def test_stress_and_closed_loop_take_a_shipped_run_folder(tmp_path, capsys):
     assert main([*stress, "--episodes", "1", "--normal-episodes", "1", "--no-progress"]) == 0
     assert "| saber-vae |" in capsys.readouterr().out
     closed = ["closed-loop", "--checkpoint", run, "--behaviours", "wrong_way", "--episodes", "1", "--no-progress"]
-    sizes = ["--false-alarms-per-hour", "600", "--calibration-hours", "0.01", "--normal-hours", "0.005", "--rates", "600"]
+    sizes = [
+        "--false-alarms-per-hour",
+        "600",
+        "--calibration-hours",
+        "0.01",
+        "--normal-hours",
+        "0.005",
+        "--rates",
+        "600",
+    ]
     assert main([*closed, *sizes, "--out", str(tmp_path / "cl")]) == 0
     assert (tmp_path / "cl" / "closed_loop.json").is_file()
 

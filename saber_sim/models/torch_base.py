@@ -100,7 +100,7 @@ class TrainConfig:
     #: stop after this many epochs without a better validation loss (None: run all epochs)
     patience: int | None = 50
     #: weights kept after training: "best" (the epoch of the lowest validation loss, as early stopping keeps)
-    #: or "last" (the final epoch's, for a schedule that anneals the lr; "best" after a divergence)
+    #: or "last" (the last finished epoch's, for a schedule that anneals the lr, and MAAD's choice)
     keep: str = "best"
     seed: int = 0
     device: str = "cpu"  #: "cpu", "cuda" or "cuda:<i>"
@@ -383,11 +383,10 @@ class TorchDetector(Detector):
             if val is not None:
                 self._sources.append(self._source(val, window_starts(val, self.window), cfg.window_cache_mb))
             try:
-                finished = self._run_epochs(prog, train, val, starts, on_epoch_end)
+                self._run_epochs(prog, train, val, starts, on_epoch_end)
             finally:
                 self._sources = []
-        if not (finished and cfg.keep == "last"):
-            self.module.load_state_dict(prog.best_state)
+        self.module.load_state_dict(prog.best_state)
 
     def _run_epochs(
         self,
@@ -396,8 +395,8 @@ class TorchDetector(Detector):
         val: FrameTensors | None,
         starts: np.ndarray,
         on_epoch_end: EpochCallback | None,
-    ) -> bool:
-        """The epochs left; False if a loss went non-finite (training stopped there)."""
+    ) -> None:
+        """The epochs left, up to a non-finite loss or spent patience."""
         cfg, opt, shuffle = self.train_config, prog.optimizer, prog.shuffle
         last = prog.epoch if self._patience_spent(prog) else cfg.epochs
         bar = tqdm(
@@ -412,13 +411,14 @@ class TorchDetector(Detector):
                 val_loss = self.validation_loss(val) if val is not None else None
             if not math.isfinite(train_loss) or (val_loss is not None and not math.isfinite(val_loss)):
                 self._diverged(prog, epoch, train_loss, val_loss)
-                bar.close()
-                return False
+                break
             monitored = train_loss if val_loss is None else val_loss
             if monitored < prog.best_loss:
                 prog.best_loss, prog.best_state, prog.bad_epochs = monitored, self._weights(), 0
             else:
                 prog.bad_epochs += 1
+            if cfg.keep == "last":  # best_state holds the weights training keeps
+                prog.best_state = self._weights()
             prog.epoch = epoch + 1
             self.history.append([train_loss, val_loss])
             bar.set_postfix(loss=f"{train_loss:.4g}", val="-" if val_loss is None else f"{val_loss:.4g}")
@@ -427,10 +427,9 @@ class TorchDetector(Detector):
             if self._patience_spent(prog):
                 break
         bar.close()
-        return True
 
     def _diverged(self, prog: _Progress, epoch: int, train_loss: float, val_loss: float | None) -> None:
-        """A non-finite loss: an error before any finished epoch, else a stop that keeps the best weights."""
+        """A non-finite loss: an error before any finished epoch, else a stop that keeps the weights ``keep`` names."""
         which = "training" if not math.isfinite(train_loss) else "validation"
         if prog.epoch == 0:
             raise UserError(
@@ -438,9 +437,10 @@ class TorchDetector(Detector):
                 f"dataset for extreme values or lower the learning rate (lr={self.train_config.lr:g})"
             )
         self.history.append([train_loss, val_loss])
+        kept = "last finished" if self.train_config.keep == "last" else "best"
         warnings.warn(
             f"{self.name}: non-finite {which} loss in epoch {epoch + 1}; training stops there "
-            f"and keeps the weights of the best epoch so far",
+            f"and keeps the weights of the {kept} epoch so far",
             RuntimeWarning,
             stacklevel=3,
         )
