@@ -323,10 +323,31 @@ def kl_standard_normal(mu: Tensor, sigma: Tensor) -> Tensor:
     return 0.5 * (sigma**2 + mu**2 - 1.0 - 2.0 * torch.log(sigma)).sum(-1)
 
 
+#: the fast recipe (measured lever by lever in ``benchmarks/recipe.py``): the paper's architecture and loss,
+#: trained with a 20x larger peak lr (Adam 1e-3) after a 2-epoch warm-up, a cosine decay over a fixed 40
+#: epochs, gradient clipping, 32 windows per batch, precomputed windows and denormals flushed. It keeps the
+#: last epoch's weights: at this lr, the epoch of the lowest validation loss can be a passing state that
+#: reconstructs better and predicts (and so detects) worse than where the annealed schedule ends
+FAST_RECIPE = {
+    "epochs": 40,
+    "lr": 1e-3,
+    "batch_size": 32,
+    "warmup_epochs": 2,
+    "cosine": True,
+    "grad_clip": 1.0,
+    "patience": None,
+    "keep": "last",
+    "flush_denormal": True,
+}
+
+
 class SaberDetector(TorchDetector):
-    """Shared training loss and score of the SABeR family; subclasses only pick a config."""
+    """Shared training loss and score of the SABeR family; subclasses only pick a config and the paper's
+    training settings (their "paper" recipe); every member trains with :data:`FAST_RECIPE` by default."""
 
     Config = SaberConfig
+    extra_recipes = {"fast": FAST_RECIPE}
+    default_recipe = "fast"
 
     def build(self) -> SaberNet:
         return SaberNet(self.config)
@@ -421,38 +442,16 @@ class SaberStepScorer:
         return np.where(batch.vehicle_mask[0], err, np.nan)
 
 
-#: the fast recipe (measured lever by lever in ``benchmarks/recipe.py``): the paper's architecture and loss,
-#: trained with a 20x larger peak lr (Adam 1e-3) after a 2-epoch warm-up, a cosine decay over a fixed 40
-#: epochs, gradient clipping, 32 windows per batch, precomputed windows and denormals flushed. It keeps the
-#: last epoch's weights: at this lr, the epoch of the lowest validation loss can be a passing state that
-#: reconstructs better and predicts (and so detects) worse than where the annealed schedule ends
-FAST_RECIPE = {
-    "epochs": 40,
-    "lr": 1e-3,
-    "batch_size": 32,
-    "warmup_epochs": 2,
-    "cosine": True,
-    "grad_clip": 1.0,
-    "patience": None,
-    "keep": "last",
-    "flush_denormal": True,
-}
-
-
 class SaberVAE(SaberDetector):
     name = "saber-vae"
     Config = SaberVAEConfig
     train_defaults = {"lr": 5e-5, "batch_size": 32}
-    extra_recipes = {"fast": FAST_RECIPE}
-    default_recipe = "fast"
 
 
 class SaberAE(SaberDetector):
     name = "saber-ae"
     Config = SaberAEConfig
     train_defaults = {"lr": 5e-5, "batch_size": 64}
-    extra_recipes = {"fast": FAST_RECIPE}
-    default_recipe = "fast"
 
 
 class AttLSTMVAE(SaberDetector):
