@@ -54,6 +54,7 @@ def report(
                 "false_alarms_per_hour": r,
                 "measured_false_alarms_per_hour": count_alarms(drives["normal"], rule, which) / normal_hours,
                 **_detection(drives["passive"], delays),
+                "detected_by_class": {b: _detection_of(drives["passive"], delays, b)["detected"] for b in behaviours},
                 "reference": rule.reference,
                 "threshold": rule.threshold,
             }
@@ -98,12 +99,18 @@ def _detection(records: Sequence[dict], delays: Sequence[float | None]) -> dict:
     }
 
 
+def _detection_of(records: Sequence[dict], delays: Sequence[float | None], behaviour: str | None) -> dict:
+    """:func:`_detection` of the drives of ``behaviour`` (None: all)."""
+    pick = [i for i, r in enumerate(records) if behaviour is None or r["behaviour"] == behaviour]
+    return _detection([records[i] for i in pick], [delays[i] for i in pick])
+
+
 def _class_summary(drives: Mapping[str, list[dict]], passive_delays: Sequence[float | None], behaviour) -> dict:
     pick = [i for i, r in enumerate(drives["passive"]) if behaviour is None or r["behaviour"] == behaviour]
     out = {
         "episodes": len(pick),
         "started": sum(drives["passive"][i]["started"] for i in pick),
-        **_detection([drives["passive"][i] for i in pick], [passive_delays[i] for i in pick]),
+        **_detection_of(drives["passive"], passive_delays, behaviour),
     }
     for ego in EGOS:
         recs = [drives[ego][i] for i in pick]
@@ -151,6 +158,7 @@ def closed_loop_markdown(report: dict) -> str:
                 f"| {p['false_alarms_per_hour']:g} | {_f(p['measured_false_alarms_per_hour'])} | "
                 f"{_pct(p['detected'])} | {_f(p['mean_delay_s'], 2)} |"
             )
+    lines += _by_class_lines(report)
     lines += [
         "",
         f"Egos at {report['false_alarms_per_hour']:g} false alarm(s) per hour (measured "
@@ -171,6 +179,22 @@ def closed_loop_markdown(report: dict) -> str:
             f"{_f(c['reactive']['mean_delay_s'], 2)} | {_pct(c['avoided_share'])} |"
         )
     return "\n".join(lines) + "\n"
+
+
+def _by_class_lines(report: dict) -> list[str]:
+    """The operating curve's detected share per class: one row per class, one column per budget."""
+    points = [p for p in report["operating_curve"] if p.get("detected_by_class")]
+    if not points:
+        return []
+    lines = [
+        "",
+        "Detected [%] per class at each budget (passive drives):\n",
+        "| class | " + " | ".join(f"{p['false_alarms_per_hour']:g}/h" for p in points) + " |",
+        "|---|" + "---|" * len(points),
+    ]
+    for name in report["classes"]:
+        lines.append(f"| {name} | " + " | ".join(_pct(p["detected_by_class"][name]) for p in points) + " |")
+    return lines
 
 
 def _pct(x: float | None) -> str:

@@ -244,6 +244,12 @@ def test_the_report_holds_every_figure(tiny_reports):
         assert {"false_alarms_per_hour", "detected", "mean_delay_s"} <= set(curve[r])
         assert 0.0 <= curve[r]["detected"] <= 1.0 and curve[r]["measured_false_alarms_per_hour"] >= 0.0
     assert curve[300.0]["threshold"] >= curve[600.0]["threshold"]  # a tighter budget, a higher threshold
+    started = {b: c["started"] for b, c in report["classes"].items()}
+    for r in (300.0, 600.0):  # the per-class shares add up to the overall one
+        by_class = curve[r]["detected_by_class"]
+        assert set(by_class) == set(report["classes"])
+        hits = sum(by_class[b] * n for b, n in started.items() if n)
+        assert hits / sum(started.values()) == pytest.approx(curve[r]["detected"])
     for c in (*report["classes"].values(), report["overall"]):
         for ego in EGOS:
             assert {"collision_rate", "min_ttc", "ttc_below_1", "ttc_below_1_5"} <= set(c[ego])
@@ -255,6 +261,7 @@ def test_the_report_holds_every_figure(tiny_reports):
     assert all(len(seeds) == 1 for seeds in starts.values())  # every ego drives the same episode
     table = closed_loop_markdown(report)
     assert "| wrong_way" in table and "| overall |" in table and "needs 3 h of calibration" in table
+    assert "| class | 300/h | 600/h |" in table
 
 
 def test_bad_closed_loop_inputs_are_clear_errors():
