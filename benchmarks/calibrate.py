@@ -6,7 +6,7 @@ For each candidate (intensity range, scale of the behaviours' durations) of the 
 test split is generated for three data seeds and scored with MAAD's constant-velocity
 model; the script prints CVM's overall AUROC and wrong-way AUROC (mean and spread over the
 seeds) and the abnormal share of frames. Normal traffic is not swept: it is fixed by the
-driver population (policies.driver.DriverDistribution). Targets (issue 2): overall AUROC
+driver population (policies.driver.DriverDistribution). Targets: overall AUROC
 in [0.75, 0.92], wrong-way below 0.80, as CVM on MAAD (83.1 and 63.2).
 """
 

@@ -1,4 +1,4 @@
-"""Scoring cost against train size: STGAE-KDE's kernel density against SABeR-VAE (issue 3, "Cost").
+"""Scoring cost against train size: STGAE-KDE's kernel density against SABeR-VAE.
 
     python benchmarks/detector_cost.py [--sizes 1 4 16] [--quick] [--threads 1] [--epochs 1]
 
