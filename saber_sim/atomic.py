@@ -82,6 +82,14 @@ def _temporary(path: Path, flag: str, make: Callable[..., object]):
         raise UserError(f"cannot write to {path.parent} ({err.strerror}); choose a writable {flag}") from None
 
 
+def _default_mode(path: str | os.PathLike, folder: bool) -> None:
+    """Give a temporary file or folder (created private, 0600 / 0700) the mode a plain ``open`` or ``mkdir``
+    would have given it under this process's umask, before it becomes an output."""
+    mask = os.umask(0)
+    os.umask(mask)
+    os.chmod(path, (0o777 if folder else 0o666) & ~mask)
+
+
 def write_atomic(path: str | os.PathLike, write: Callable[[Path], None], flag: str = "--out") -> Path:
     """Call ``write`` on a temporary file beside ``path``, then move it into place."""
     path = make_parent(path, flag)
@@ -94,6 +102,7 @@ def write_atomic(path: str | os.PathLike, write: Callable[[Path], None], flag: s
         write(Path(tmp))
         with open(tmp, "rb+") as f:
             os.fsync(f.fileno())
+        _default_mode(tmp, folder=False)
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):
@@ -163,6 +172,7 @@ def staging_dir(out: str | os.PathLike, flag: str = "--out") -> Iterator[Path]:
     out = make_parent(out, flag)
     clean_stale(out)
     tmp = Path(_temporary(out, flag, tempfile.mkdtemp))
+    _default_mode(tmp, folder=True)
     try:
         yield tmp
     finally:

@@ -102,6 +102,18 @@ def test_every_output_folder_follows_the_same_rule(tiny_dataset, cvm_run, tmp_pa
     assert picture.read_text() == "my picture"
 
 
+def test_outputs_get_the_modes_of_plain_files_and_folders_under_the_umask(tmp_path):
+    old = os.umask(0o027)
+    try:
+        saber_sim.atomic.write_text(tmp_path / "a.txt", "x")
+        with saber_sim.atomic.atomic_dir(tmp_path / "out") as tmp:
+            (tmp / "b.txt").write_text("y")
+    finally:
+        os.umask(old)
+    assert (tmp_path / "a.txt").stat().st_mode & 0o777 == 0o640
+    assert (tmp_path / "out").stat().st_mode & 0o777 == 0o750
+
+
 def test_an_empty_output_folder_counts_as_absent(tmp_path, capsys):
     out = tmp_path / "empty"
     out.mkdir()
