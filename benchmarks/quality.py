@@ -90,8 +90,7 @@ def training_lengths(runs: Path) -> list[tuple[str, str, int, int, str, str]]:
             ended = f"diverged in epoch {len(history)}"
         else:
             ended = "early stop" if len(history) < train["epochs"] else "all epochs"
-        kept = "last" if train.get("keep") == "last" and not ended.startswith("diverged") else "best"
-        rows.append((path.parent.name, train.get("recipe", "paper"), len(history), best, kept, ended))
+        rows.append((path.parent.name, train.get("recipe", "paper"), len(history), best, train.get("keep", "best"), ended))
     return rows
 
 
