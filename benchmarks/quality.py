@@ -90,7 +90,8 @@ def training_lengths(runs: Path) -> list[tuple[str, str, int, int, str, str]]:
             ended = f"diverged in epoch {len(history)}"
         else:
             ended = "early stop" if len(history) < train["epochs"] else "all epochs"
-        rows.append((path.parent.name, train.get("recipe", "paper"), len(history), best, train.get("keep", "best"), ended))
+        recipe, kept = train.get("recipe", "paper"), train.get("keep", "best")
+        rows.append((path.parent.name, recipe, len(history), best, kept, ended))
     return rows
 
 
