@@ -1,11 +1,11 @@
-"""Shared fixtures: one torch thread, one tiny generated dataset per test session, an interrupted fit."""
+"""Shared fixtures: one torch thread, a small preset, a tiny generated dataset per session, an interrupted fit."""
 
 from __future__ import annotations
 
 import pytest
 
 from saber_sim.data.generator import generate
-from saber_sim.data.presets import get_preset
+from saber_sim.data.presets import customise, get_preset
 
 
 @pytest.fixture(autouse=True, scope="session")
@@ -17,6 +17,24 @@ def one_torch_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(before)
+
+
+@pytest.fixture(scope="session")
+def small_preset():
+    """``tiny`` cut to a few episodes and three anomaly classes: seconds to generate."""
+    return customise(
+        get_preset("tiny"),
+        train_episodes=3,
+        val_episodes=1,
+        test_normal_episodes=1,
+        behaviours=("wrong_way", "tailgating", "skidding"),
+    )
+
+
+@pytest.fixture(scope="session")
+def closed_loop_sizes() -> list[str]:
+    """CLI flags that size a closed-loop run to seconds: a loose budget calibrated on a minute of driving."""
+    return ["--false-alarms-per-hour", "600", "--calibration-hours", "0.01", "--normal-hours", "0.005"]
 
 
 @pytest.fixture(scope="session")

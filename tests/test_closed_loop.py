@@ -277,7 +277,7 @@ def test_bad_closed_loop_inputs_are_clear_errors():
         closed_loop_eval(CVM(), preset, **kw, alarm=foreign)
 
 
-def test_cli_closed_loop_writes_its_outputs_and_guards_them(tmp_path, capsys):
+def test_cli_closed_loop_writes_its_outputs_and_guards_them(tmp_path, capsys, closed_loop_sizes):
     out = tmp_path / "cl"
     args = [
         "closed-loop",
@@ -291,12 +291,7 @@ def test_cli_closed_loop_writes_its_outputs_and_guards_them(tmp_path, capsys):
         "wrong_way",
         "--background-vehicles",
         "1",
-        "--false-alarms-per-hour",
-        "600",
-        "--calibration-hours",
-        "0.01",
-        "--normal-hours",
-        "0.005",
+        *closed_loop_sizes,
         "--rates",
         "600",
         "--no-progress",
@@ -321,7 +316,7 @@ def test_cli_closed_loop_writes_its_outputs_and_guards_them(tmp_path, capsys):
     assert main(["closed-loop", "--checkpoint", str(tmp_path), "--preset", "tiny"]) == 2
 
 
-def test_stress_cli_reports_closed_loop_figures_when_asked(tiny_dataset, tmp_path):
+def test_stress_cli_reports_closed_loop_figures_when_asked(tiny_dataset, tmp_path, closed_loop_sizes):
     from saber_sim.training import train_run
 
     run = train_run("cvm", tiny_dataset, tmp_path / "cvm", progress=False)
@@ -338,12 +333,7 @@ def test_stress_cli_reports_closed_loop_figures_when_asked(tiny_dataset, tmp_pat
             "--normal-episodes",
             "1",
             "--closed-loop",
-            "--false-alarms-per-hour",
-            "600",
-            "--calibration-hours",
-            "0.01",
-            "--normal-hours",
-            "0.005",
+            *closed_loop_sizes,
             "--out",
             str(out),
             "--no-progress",

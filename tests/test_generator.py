@@ -12,27 +12,19 @@ from saber_sim.cli import main
 from saber_sim.data import generator
 from saber_sim.data.generator import generate
 from saber_sim.data.io import read_dataset
-from saber_sim.data.presets import MAAD_CLASSES, customise, get_preset, scaled
+from saber_sim.data.presets import MAAD_CLASSES, get_preset, scaled
 from saber_sim.data.schema import COLUMNS
-
-SMALL = customise(
-    get_preset("tiny"),
-    train_episodes=3,
-    val_episodes=1,
-    test_normal_episodes=1,
-    behaviours=("wrong_way", "tailgating", "skidding"),
-)
 
 
 def _files(folder):
     return {p.name: p.read_bytes() for p in sorted(folder.iterdir())}
 
 
-def test_same_seed_is_byte_identical_and_workers_match_serial(tmp_path):
-    generate(SMALL, 1, tmp_path / "a", progress=False)
-    generate(SMALL, 1, tmp_path / "b", progress=False)
-    generate(SMALL, 1, tmp_path / "c", workers=2, progress=False)
-    generate(SMALL, 2, tmp_path / "d", progress=False)
+def test_same_seed_is_byte_identical_and_workers_match_serial(tmp_path, small_preset):
+    generate(small_preset, 1, tmp_path / "a", progress=False)
+    generate(small_preset, 1, tmp_path / "b", progress=False)
+    generate(small_preset, 1, tmp_path / "c", workers=2, progress=False)
+    generate(small_preset, 2, tmp_path / "d", progress=False)
     a = _files(tmp_path / "a")
     assert a == _files(tmp_path / "b") == _files(tmp_path / "c")
     assert a["test.parquet"] != _files(tmp_path / "d")["test.parquet"]
@@ -76,16 +68,16 @@ def test_only_the_acting_vehicle_is_labelled(tiny_dataset):
             assert (lab == 1).any()
 
 
-def test_existing_output_is_refused_and_overwrite_replaces(tmp_path):
+def test_existing_output_is_refused_and_overwrite_replaces(tmp_path, small_preset):
     out = tmp_path / "ds"
-    generate(SMALL, 0, out, progress=False)
+    generate(small_preset, 0, out, progress=False)
     with pytest.raises(FileExistsError, match="--overwrite"):
-        generate(SMALL, 0, out, progress=False)
-    generate(SMALL, 3, out, overwrite=True, progress=False)
+        generate(small_preset, 0, out, progress=False)
+    generate(small_preset, 3, out, overwrite=True, progress=False)
     assert json.loads((out / "meta.json").read_text())["seed"] == 3
 
 
-def test_interrupted_generation_leaves_nothing(tmp_path, monkeypatch):
+def test_interrupted_generation_leaves_nothing(tmp_path, monkeypatch, small_preset):
     real = generator.run_episode
 
     def failing(preset, task, env=None):
@@ -95,7 +87,7 @@ def test_interrupted_generation_leaves_nothing(tmp_path, monkeypatch):
 
     monkeypatch.setattr(generator, "run_episode", failing)
     with pytest.raises(KeyboardInterrupt):
-        generate(SMALL, 0, tmp_path / "ds", progress=False)
+        generate(small_preset, 0, tmp_path / "ds", progress=False)
     assert list(tmp_path.iterdir()) == []
 
 
@@ -150,27 +142,27 @@ def test_generating_data_does_not_import_torch(tmp_path):
     assert res.returncode == 0, res.stderr
 
 
-def test_shard_size_and_workers_do_not_change_a_byte(tmp_path):
-    generate(SMALL, 4, tmp_path / "serial", progress=False)
-    generate(SMALL, 4, tmp_path / "one", workers=2, shard_episodes=1, progress=False)
-    generate(SMALL, 4, tmp_path / "three", workers=2, shard_episodes=3, progress=False)
+def test_shard_size_and_workers_do_not_change_a_byte(tmp_path, small_preset):
+    generate(small_preset, 4, tmp_path / "serial", progress=False)
+    generate(small_preset, 4, tmp_path / "one", workers=2, shard_episodes=1, progress=False)
+    generate(small_preset, 4, tmp_path / "three", workers=2, shard_episodes=3, progress=False)
     assert _files(tmp_path / "serial") == _files(tmp_path / "one") == _files(tmp_path / "three")
 
 
-def test_a_large_split_is_written_in_parts_and_read_back_equal(tmp_path, monkeypatch):
+def test_a_large_split_is_written_in_parts_and_read_back_equal(tmp_path, monkeypatch, small_preset):
     from saber_sim.data import layout
     from saber_sim.data.generator import generate_tables
     from saber_sim.data.io import iter_split
 
-    whole = generate(SMALL, 5, tmp_path / "whole", progress=False)
+    whole = generate(small_preset, 5, tmp_path / "whole", progress=False)
     monkeypatch.setattr(layout, "PART_ROWS", 150)  # a part closes after the episode that reaches 150 rows
-    parted = generate(SMALL, 5, tmp_path / "parted", workers=2, shard_episodes=2, progress=False)
+    parted = generate(small_preset, 5, tmp_path / "parted", workers=2, shard_episodes=2, progress=False)
     parts = sorted(p.name for p in (tmp_path / "parted" / "train").iterdir())
     assert len(parts) >= 2 and parts[0] == "part-00000.parquet" and not (tmp_path / "parted" / "train.parquet").exists()
     on_disk = {p.relative_to(tmp_path / "parted").as_posix() for p in (tmp_path / "parted").rglob("*.parquet")}
     assert set(parted["files"]) == on_disk
     assert parted["counts"] == whole["counts"]
-    tables = generate_tables(SMALL, 5, progress=False)
+    tables = generate_tables(small_preset, 5, progress=False)
     for split, df in read_dataset(tmp_path / "parted").items():
         pd.testing.assert_frame_equal(df, tables[split], check_exact=True)
         pd.testing.assert_frame_equal(df, read_dataset(tmp_path / "whole")[split], check_exact=True)
@@ -205,14 +197,14 @@ def test_cli_scale_multiplies_the_preset_before_explicit_counts(tmp_path, capsys
     assert meta["counts"]["train"]["episodes"] == 1
 
 
-def test_a_killed_worker_process_is_replaced_without_losing_or_repeating_an_episode(tmp_path):
+def test_a_killed_worker_process_is_replaced_without_losing_or_repeating_an_episode(tmp_path, small_preset):
     import multiprocessing as mp
     import os
     import signal
     import threading
     import time
 
-    generate(SMALL, 2, tmp_path / "serial", progress=False)
+    generate(small_preset, 2, tmp_path / "serial", progress=False)
     killed: list[int] = []
     stop = threading.Event()
 
@@ -227,7 +219,7 @@ def test_a_killed_worker_process_is_replaced_without_losing_or_repeating_an_epis
     killer = threading.Thread(target=kill_a_worker)
     killer.start()
     try:
-        generate(SMALL, 2, tmp_path / "pool", workers=2, shard_episodes=1, progress=False)
+        generate(small_preset, 2, tmp_path / "pool", workers=2, shard_episodes=1, progress=False)
     finally:
         stop.set()
         killer.join()
@@ -235,17 +227,17 @@ def test_a_killed_worker_process_is_replaced_without_losing_or_repeating_an_epis
     assert _files(tmp_path / "serial") == _files(tmp_path / "pool")
 
 
-def test_training_tensors_read_file_by_file_equal_those_of_the_whole_split(tmp_path, monkeypatch):
+def test_training_tensors_read_file_by_file_equal_those_of_the_whole_split(tmp_path, monkeypatch, small_preset):
     from saber_sim.data import layout
     from saber_sim.features import frame_tensors
     from saber_sim.training import load_splits
 
     monkeypatch.setattr(layout, "PART_ROWS", 150)
-    generate(SMALL, 6, tmp_path / "parted", progress=False)
+    generate(small_preset, 6, tmp_path / "parted", progress=False)
     assert len(list((tmp_path / "parted" / "train").iterdir())) >= 2
     whole = read_dataset(tmp_path / "parted", ("train", "val"))
     for split, frames in load_splits(tmp_path / "parted").items():
-        expected = frame_tensors(whole[split], SMALL.dt)
+        expected = frame_tensors(whole[split], small_preset.dt)
         for name, value in vars(expected).items():
             np.testing.assert_array_equal(getattr(frames, name), value, err_msg=name)
 

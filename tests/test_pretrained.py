@@ -63,23 +63,13 @@ def test_a_regenerated_preset_reproduces_a_shipped_runs_test_auroc(maad):
         assert measured[metric] == pytest.approx(recorded[metric], abs=1e-6)
 
 
-def test_stress_and_closed_loop_take_a_shipped_run_folder(tmp_path, capsys):
+def test_stress_and_closed_loop_take_a_shipped_run_folder(tmp_path, capsys, closed_loop_sizes):
     run = str(PRETRAINED / "saber-vae-seed0")
     stress = ["stress", "--checkpoint", run, "--anomaly", "policies.extra_anomalies:SuddenBraking"]
     assert main([*stress, "--episodes", "1", "--normal-episodes", "1", "--no-progress"]) == 0
     assert "| saber-vae |" in capsys.readouterr().out
     closed = ["closed-loop", "--checkpoint", run, "--behaviours", "wrong_way", "--episodes", "1", "--no-progress"]
-    sizes = [
-        "--false-alarms-per-hour",
-        "600",
-        "--calibration-hours",
-        "0.01",
-        "--normal-hours",
-        "0.005",
-        "--rates",
-        "600",
-    ]
-    assert main([*closed, *sizes, "--out", str(tmp_path / "cl")]) == 0
+    assert main([*closed, *closed_loop_sizes, "--rates", "600", "--out", str(tmp_path / "cl")]) == 0
     assert (tmp_path / "cl" / "closed_loop.json").is_file()
 
 

@@ -19,15 +19,6 @@ import ray
 from saber_sim.backends import Backend, run_tasks
 from saber_sim.cli import main
 from saber_sim.data.generator import generate
-from saber_sim.data.presets import customise, get_preset
-
-SMALL = customise(
-    get_preset("tiny"),
-    train_episodes=3,
-    val_episodes=1,
-    test_normal_episodes=1,
-    behaviours=("wrong_way", "tailgating", "skidding"),
-)
 
 
 @pytest.fixture(scope="module")
@@ -42,9 +33,9 @@ def _files(folder: Path) -> dict[str, bytes]:
     return {p.relative_to(folder).as_posix(): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
 
 
-def test_ray_output_is_byte_identical_to_serial(tmp_path, local_ray):
-    generate(SMALL, 1, tmp_path / "serial", progress=False)
-    generate(SMALL, 1, tmp_path / "ray", backend="ray", shard_episodes=2, progress=False)
+def test_ray_output_is_byte_identical_to_serial(tmp_path, local_ray, small_preset):
+    generate(small_preset, 1, tmp_path / "serial", progress=False)
+    generate(small_preset, 1, tmp_path / "ray", backend="ray", shard_episodes=2, progress=False)
     assert _files(tmp_path / "serial") == _files(tmp_path / "ray")
 
 
@@ -97,10 +88,10 @@ def _killing(task: str, when=lambda: True):
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="finds the worker through /proc")
-def test_a_killed_worker_is_retried_without_losing_or_repeating_an_episode(tmp_path, local_ray):
-    generate(SMALL, 2, tmp_path / "serial", progress=False)
+def test_a_killed_worker_is_retried_without_losing_or_repeating_an_episode(tmp_path, local_ray, small_preset):
+    generate(small_preset, 2, tmp_path / "serial", progress=False)
     with _killing("run_shard") as killed:
-        generate(SMALL, 2, tmp_path / "ray", backend="ray", shard_episodes=1, progress=False)
+        generate(small_preset, 2, tmp_path / "ray", backend="ray", shard_episodes=1, progress=False)
     assert killed, "no shard was running to kill"
     assert _files(tmp_path / "serial") == _files(tmp_path / "ray")
 
