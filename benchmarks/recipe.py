@@ -45,7 +45,7 @@ from saber_sim.data.io import read_dataset
 from saber_sim.metrics import frame_table, run_metrics
 from saber_sim.models import detector_class, load_checkpoint
 from saber_sim.scoring import score_frames
-from saber_sim.training import checkpoint_path, load_splits, make_detector
+from saber_sim.training import load_splits, make_detector
 
 #: (row, TrainConfig overrides on the paper recipe) of the speed part; "threads" and "compile" are extra keys
 SPEED_ROWS: list[tuple[str, dict[str, Any]]] = [
@@ -234,7 +234,7 @@ def main() -> None:
     parts = {p.strip() for p in args.parts.split(",")}
     warm = None
     if args.child is not None or parts & {"speed", "contention"}:
-        warm = load_checkpoint(checkpoint_path(args.warm_start))["state"]["state_dict"]
+        warm = load_checkpoint(args.warm_start)["state"]["state_dict"]
     if args.child is not None:
         return child(args, splits, warm)
     print(f"{os.cpu_count()} CPU cores ({len(os.sched_getaffinity(0))} usable), torch {torch.__version__}")

@@ -21,7 +21,7 @@ from saber_sim.errors import InputMissingError, OutputExistsError, UserError
 from saber_sim.features import FEATURE_COLUMNS, FrameTensors, concat_frames, frame_tensors
 from saber_sim.jsonable import plain
 from saber_sim.models import detector_class, detector_from_checkpoint, load_checkpoint
-from saber_sim.models.base import RUN_CHECKPOINT, Detector
+from saber_sim.models.base import RUN_CHECKPOINT, Detector, checkpoint_path
 
 CHECKPOINT = RUN_CHECKPOINT
 #: dataset meta fields a checkpoint must agree with to score a dataset
@@ -205,12 +205,6 @@ def _train_or_resume(
     return train_run(
         model, data, run, seed=seed, epochs=epochs, device=device, resume=resume, progress=progress, recipe=recipe
     )
-
-
-def checkpoint_path(run: str | Path) -> Path:
-    """The checkpoint of a run folder, or the given file itself."""
-    run = Path(run)
-    return run / CHECKPOINT if run.is_dir() else run
 
 
 def load_finished_run(run: str | Path) -> tuple[Path, dict]:

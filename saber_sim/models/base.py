@@ -157,6 +157,12 @@ def save_checkpoint(ckpt: dict[str, Any], path: str | os.PathLike) -> None:
     write_atomic(path, lambda tmp: torch.save(ckpt, tmp))
 
 
+def checkpoint_path(run: str | os.PathLike) -> Path:
+    """The checkpoint of a run folder (its :data:`RUN_CHECKPOINT`), or the given file itself."""
+    run = Path(run)
+    return run / RUN_CHECKPOINT if run.is_dir() else run
+
+
 def load_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
     """Load a checkpoint file, or a run folder's :data:`RUN_CHECKPOINT`, safely (``weights_only=True``);
     a one-line :class:`UserError` for any other file.
@@ -166,9 +172,7 @@ def load_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
     """
     import torch
 
-    path = Path(path)
-    if path.is_dir():
-        path = path / RUN_CHECKPOINT
+    path = checkpoint_path(path)
     if not path.is_file():
         raise InputMissingError(f"no checkpoint at {path}")
     try:

@@ -413,11 +413,12 @@ class TorchDetector(Detector):
                 self._diverged(prog, epoch, train_loss, val_loss)
                 break
             monitored = train_loss if val_loss is None else val_loss
-            if monitored < prog.best_loss:
-                prog.best_loss, prog.best_state, prog.bad_epochs = monitored, self._weights(), 0
+            better = monitored < prog.best_loss
+            if better:
+                prog.best_loss, prog.bad_epochs = monitored, 0
             else:
                 prog.bad_epochs += 1
-            if cfg.keep == "last":  # best_state holds the weights training keeps
+            if better or cfg.keep == "last":  # best_state holds the weights training keeps
                 prog.best_state = self._weights()
             prog.epoch = epoch + 1
             self.history.append([train_loss, val_loss])
