@@ -1,14 +1,15 @@
 """Scale: per-core speed-up of the indexed road, backends side by side, per-task overhead, driver memory.
 
-    python benchmarks/scale.py [--sections per-core,backends,overhead] [--rss 10 100]
+    python benchmarks/scale.py [--sections per-core,backends,overhead] [--rounds 3] [--rss 10 100]
 
 ``per-core``: vehicle-steps per second at 2, 30 and 100 vehicles of a plain ``env.step`` loop
 (highway-env's stock road, its default Kinematics observation), of the generator on the
 stock road and of the generator on the indexed road (``envs.indexed_road``), the same scenes
 in one process, episode by episode in turn, so that load on the machine hits all three alike.
 
-``backends``: one preset generated serially, with ``--workers 2`` and on a local 2-CPU Ray
-(started inside the timing, and separately timed), the same episodes each time.
+``backends``: one preset generated serially, with ``--workers 2`` and on a local 2-CPU Ray,
+the same episodes each time, the three in turn for ``--rounds`` rounds (medians reported); Ray
+is started once and its start timed apart.
 
 ``overhead``: the cost of one empty task through ``saber_sim.backends.run_tasks`` on each
 backend, the driver's cost per episode (counts and parquet writing, serial by design) and the
@@ -112,39 +113,61 @@ def print_per_core(results: list[dict]) -> None:
         )
 
 
-def backends(preset_name: str) -> dict:
+BACKENDS = {
+    "serial": Backend(),
+    "--workers 2": Backend(workers=2),
+    "ray, local 2 CPUs": Backend("ray", workers=2),
+}
+
+
+def backends(preset_name: str, rounds: int) -> dict:
+    """[s] the preset generated on each backend in turn, ``rounds`` times; one local Ray, started (timed) once.
+
+    Taking the backends in turn lets the machine's load hit them alike. Ray's first round
+    includes its workers' start (a fresh interpreter importing saber-sim); later rounds reuse them.
+    """
     preset = get_preset(preset_name)
     import ray
 
-    out = {}
-    for label, backend in (
-        ("serial", Backend()),
-        ("--workers 2", Backend(workers=2)),
-        ("ray, local 2 CPUs", Backend("ray", workers=2)),
-    ):
-        start = time.perf_counter()
-        rows = sum(len(shard.table) for shard in shard_tables(preset, 0, backend, progress=False))
-        out[label] = {"rows": rows, "seconds": time.perf_counter() - start}
     start = time.perf_counter()
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
-    out["ray start"] = time.perf_counter() - start
-    ray.shutdown()
-    return {"preset": preset.id, "episodes": len(episode_tasks(preset, 0)), "runs": out}
+    ray_start = time.perf_counter() - start
+    seconds: dict[str, list[float]] = {label: [] for label in BACKENDS}
+    try:
+        for _ in range(rounds):
+            for label, backend in BACKENDS.items():
+                start = time.perf_counter()
+                rows = sum(len(shard.table) for shard in shard_tables(preset, 0, backend, progress=False))
+                seconds[label].append(time.perf_counter() - start)
+    finally:
+        ray.shutdown()
+    return {
+        "preset": preset.id,
+        "episodes": len(episode_tasks(preset, 0)),
+        "rows": rows,
+        "seconds": seconds,
+        "ray start": ray_start,
+    }
 
 
 def print_backends(r: dict) -> None:
-    runs = r["runs"]
-    serial = runs["serial"]["rows"] / runs["serial"]["seconds"]
-    print(f"\n## Backends: {r['preset']} ({r['episodes']} episodes), vehicle-steps/s\n")
-    print("| backend | seconds | vehicle-steps/s | / serial |")
-    print("|---|---:|---:|---:|")
-    for label in ("serial", "--workers 2", "ray, local 2 CPUs"):
-        rate = runs[label]["rows"] / runs[label]["seconds"]
-        print(f"| {label} | {runs[label]['seconds']:.1f} | {rate:.0f} | {rate / serial:.2f}x |")
-    ray_s = runs["ray, local 2 CPUs"]["seconds"] - runs["ray start"]
-    rate = runs["ray, local 2 CPUs"]["rows"] / ray_s
-    label = f"ray, local 2 CPUs, after its start ({runs['ray start']:.1f} s)"
-    print(f"| {label} | {ray_s:.1f} | {rate:.0f} | {rate / serial:.2f}x |")
+    serial = float(np.median(r["seconds"]["serial"]))
+    rounds = len(r["seconds"]["serial"])
+    print(f"\n## Backends: {r['preset']} ({r['episodes']} episodes), {rounds} rounds, backends in turn\n")
+    print("| backend | seconds per round | median s | vehicle-steps/s | / serial |")
+    print("|---|---|---:|---:|---:|")
+
+    def row(label: str, times: list[float]) -> None:
+        median = float(np.median(times))
+        per_round = ", ".join(f"{t:.1f}" for t in times)
+        print(f"| {label} | {per_round} | {median:.1f} | {r['rows'] / median:.0f} | {serial / median:.2f}x |")
+
+    for label, times in r["seconds"].items():
+        row(label, times)
+    ray = r["seconds"]["ray, local 2 CPUs"]
+    if len(ray) > 1:
+        row("ray, workers already started (rounds 2+)", ray[1:])
+    print(f"\nRay's own start (`ray.init`, not in the rounds): {r['ray start']:.1f} s")
 
 
 def _nothing(i: int) -> int:
@@ -240,6 +263,7 @@ def main() -> None:
     ap.add_argument("--sections", default="per-core,backends,overhead")
     ap.add_argument("--episodes", type=int, nargs=3, default=[40, 6, 3], metavar=("AT2", "AT30", "AT100"))
     ap.add_argument("--backends-preset", default="maad4x")
+    ap.add_argument("--rounds", type=int, default=3, help="backends: each backend this many times, in turn")
     ap.add_argument("--overhead-tasks", type=int, default=200)
     ap.add_argument("--rss", type=int, nargs="*", default=[], metavar="SCALE")
     args = ap.parse_args()
@@ -247,7 +271,7 @@ def main() -> None:
     if "per-core" in sections:
         print_per_core([per_core(v, n) for v, n in zip((2, 30, 100), args.episodes)])
     if "backends" in sections:
-        print_backends(backends(args.backends_preset))
+        print_backends(backends(args.backends_preset, args.rounds))
     if "overhead" in sections:
         print_overhead(overhead(args.backends_preset, args.overhead_tasks))
     if args.rss:
