@@ -45,13 +45,17 @@ def interrupted_run(tiny_dataset, splits, tmp_path, interrupted_fit) -> Path:
     return run
 
 
-def test_every_saber_model_has_both_recipes_and_fast_is_the_default():
+def test_saber_models_and_rae_recon_have_both_recipes_and_fast_is_the_default():
     for name in ("saber-vae", "saber-ae"):
         cls = detector_class(name)
         assert list(cls.recipes()) == ["paper", "fast"]
         assert cls.default_train_config().recipe == "fast"
         paper = cls.default_train_config(recipe="paper")
         assert (paper.recipe, paper.lr, paper.optimizer, paper.cosine) == ("paper", 5e-5, "adam", False)
+    rae = detector_class("rae-recon")
+    assert rae.default_train_config().recipe == "fast" and rae.default_train_config().epochs == 40
+    paper = rae.default_train_config(recipe="paper")
+    assert (paper.lr, paper.batch_size, paper.epochs, paper.patience) == (1e-3, 128, 500, 50)
     with pytest.raises(ValueError, match="no training recipe 'fast'; its recipes: paper"):
         make_detector("stgae", recipe="fast")
 

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 from torch import Tensor, nn
 
+from saber_sim.models.saber import FAST_RECIPE
 from saber_sim.models.torch_base import ModelConfig, TorchDetector, WindowTensors, l2, masked_mean
 
 
@@ -19,8 +20,9 @@ from saber_sim.models.torch_base import ModelConfig, TorchDetector, WindowTensor
 class RAEReconConfig(ModelConfig):
     """Sizes the paper leaves unstated, chosen here: 2-layer LSTMs of 64 units, a 16-d latent.
 
-    Training (``RAERecon.train_defaults``) follows MAAD's seq2seq config: Adam lr 1e-3, 128
-    windows per step, and a mean squared error loss on the scaled displacements.
+    Training: a mean squared error loss on the scaled displacements. The "paper" recipe
+    (``RAERecon.train_defaults``) is MAAD's seq2seq config, Adam lr 1e-3 and 128 windows per step;
+    the default, "fast", is the SABeR family's (:data:`saber_sim.models.saber.FAST_RECIPE`).
     """
 
     hidden_size: int = 64
@@ -52,6 +54,8 @@ class RAERecon(TorchDetector):
     name = "rae-recon"
     Config = RAEReconConfig
     train_defaults = {"lr": 1e-3, "batch_size": 128}
+    extra_recipes = {"fast": FAST_RECIPE}
+    default_recipe = "fast"
 
     def build(self) -> RAEReconNet:
         return RAEReconNet(self.config)
