@@ -57,8 +57,9 @@ import pandas as pd
 import torch
 
 from saber_sim.data.io import read_dataset, read_meta
-from saber_sim.evaluation import evaluate, plain
+from saber_sim.evaluation import evaluate
 from saber_sim.features import frame_tensors, gather
+from saber_sim.jsonable import plain
 from saber_sim.metrics import frame_table, to_markdown
 from saber_sim.models.kde import GaussianKDE
 from saber_sim.models.stgae import STGAEKDE, STGAEKDEConfig, STGAENet, bivariate_nll, relative_adjacency
