@@ -33,7 +33,7 @@ import numpy as np
 
 from envs.divided_highway import DividedHighwayEnv
 from envs.road import RoadGeometry
-from saber_sim.backends import Backend, run_tasks
+from saber_sim.backends import Backend, init_ray, run_tasks
 from saber_sim.data.generator import (
     ShardTable,
     base_config,
@@ -130,7 +130,7 @@ def backends(preset_name: str, rounds: int) -> dict:
     import ray
 
     start = time.perf_counter()
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    init_ray(num_cpus=2)
     ray_start = time.perf_counter() - start
     seconds: dict[str, list[float]] = {label: [] for label in BACKENDS}
     try:
@@ -167,7 +167,7 @@ def print_backends(r: dict) -> None:
     ray = r["seconds"]["ray, local 2 CPUs"]
     if len(ray) > 1:
         row("ray, workers already started (rounds 2+)", ray[1:])
-    print(f"\nRay's own start (`ray.init`, not in the rounds): {r['ray start']:.1f} s")
+    print(f"\nRay's own start (`init_ray`, not in the rounds): {r['ray start']:.1f} s")
 
 
 def _nothing(i: int) -> int:
@@ -180,7 +180,7 @@ def overhead(preset_name: str, tasks: int) -> dict:
     out = {}
     for label, backend in (("--workers 2", Backend(workers=2)), ("ray, local 2 CPUs", Backend("ray", workers=2))):
         if backend.kind == "ray":
-            ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+            init_ray(num_cpus=2)
         try:
             list(run_tasks(_nothing, [(i,) for i in range(8)], backend))  # workers up
             start = time.perf_counter()

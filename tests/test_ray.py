@@ -16,7 +16,7 @@ import pandas as pd
 import pytest
 import ray
 
-from saber_sim.backends import Backend, run_tasks
+from saber_sim.backends import Backend, init_ray, run_tasks
 from saber_sim.cli import main
 from saber_sim.data.generator import generate
 
@@ -24,13 +24,18 @@ from saber_sim.data.generator import generate
 @pytest.fixture(scope="module")
 def local_ray():
     """One local Ray instance for the module (starting one takes seconds)."""
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, object_store_memory=200 * 2**20)
+    init_ray(num_cpus=2, object_store_memory=200 * 2**20)
     yield
     ray.shutdown()
 
 
 def _files(folder: Path) -> dict[str, bytes]:
     return {p.relative_to(folder).as_posix(): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def test_a_local_instance_runs_its_workers_at_this_process_niceness(local_ray):
+    niceness = ray.remote(lambda: os.nice(0)).remote()  # os.nice(0) reads the niceness
+    assert ray.get(niceness) == os.nice(0)
 
 
 def test_ray_output_is_byte_identical_to_serial(tmp_path, local_ray, small_preset):
