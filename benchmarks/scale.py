@@ -267,6 +267,8 @@ def main() -> None:
     ap.add_argument("--overhead-tasks", type=int, default=200)
     ap.add_argument("--rss", type=int, nargs="*", default=[], metavar="SCALE")
     args = ap.parse_args()
+    if args.rounds < 1:
+        ap.error(f"--rounds must be >= 1, got {args.rounds}")
     sections = set(args.sections.split(","))
     if "per-core" in sections:
         print_per_core([per_core(v, n) for v, n in zip((2, 30, 100), args.episodes)])

@@ -223,7 +223,8 @@ def init_ray(address: str | None = None, num_cpus: int | None = None, **kwargs: 
     """Join the Ray cluster at ``address``, or start a local instance of ``num_cpus`` CPUs (default: all).
 
     A local instance runs its workers at the niceness of this process: Ray's default (15) lets any
-    other process on the machine preempt them, which cost local runs about 5 % on 2 cores.
+    other process on the machine preempt them, which slowed local runs on 2 cores by 5-12 %
+    (docs/results.md, Scale).
     """
     ray = _import_ray()
     local = {"_system_config": {"worker_niceness": 0}} if address is None else {}
