@@ -65,25 +65,9 @@ class WindowBatch:
     vehicle_mask: np.ndarray  # (B, N) bool: vehicle present in all T steps of the window
 
 
-FEATURE_COLUMNS = (
-    "episode_id",
-    "t",
-    "vehicle_id",
-    "x",
-    "y",
-    "vx",
-    "vy",
-    "label",
-    "front_x",
-    "front_y",
-    "front_ok",
-    "left_x",
-    "left_y",
-    "left_ok",
-    "right_x",
-    "right_y",
-    "right_ok",
-)
+#: the lane-node columns of a dataset (docs/design.md): the front, left and right nodes and whether each exists
+LANE_NODE_COLUMNS = ("front_x", "front_y", "front_ok", "left_x", "left_y", "left_ok", "right_x", "right_y", "right_ok")
+FEATURE_COLUMNS = ("episode_id", "t", "vehicle_id", "x", "y", "vx", "vy", "label", *LANE_NODE_COLUMNS)
 
 
 def frame_tensors(

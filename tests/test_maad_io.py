@@ -15,7 +15,7 @@ from saber_sim.data.generator import generate_tables
 from saber_sim.data.maad import COLUMNS, MAAD_GEOMETRY, MARKER, export_maad, load_maad
 from saber_sim.data.presets import customise, get_preset
 from saber_sim.data.schema import COLUMNS as SCHEMA
-from saber_sim.data.schema import LANE_NODE_COLUMNS
+from saber_sim.features import LANE_NODE_COLUMNS
 
 KEYS = ["episode_id", "t", "vehicle_id"]
 

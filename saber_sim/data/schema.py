@@ -64,19 +64,6 @@ COLUMNS: dict[str, str] = {
     "intensity": "float64",  # behaviour intensity in [0, 1]; 0.0 for normal drivers
 }
 
-LANE_NODE_COLUMNS = (
-    "front_x",
-    "front_y",
-    "front_ok",
-    "left_x",
-    "left_y",
-    "left_ok",
-    "right_x",
-    "right_y",
-    "right_ok",
-)
-
-
 #: [m] how far beyond the paved road (across it) and beyond its ends (lane nodes) a coordinate
 #: may lie: 10 km, more than a vehicle covers in any episode at SPEED_LIMIT (2.5 km in 25 s)
 POSITION_MARGIN = 1.0e4
