@@ -62,6 +62,8 @@ class AlarmRule:
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> AlarmRule:
+        if not isinstance(d, Mapping) or not isinstance(d.get("calibration", {}), Mapping):
+            raise UserError(f"not a saber-sim alarm rule (a JSON object with a calibration object; got {d!r:.60})")
         if d.get("format") != FORMAT:
             raise UserError(f"not a saber-sim alarm rule (format {d.get('format')!r}, expected {FORMAT!r})")
         return cls(

@@ -19,7 +19,7 @@ import os
 import re
 import shutil
 import tempfile
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -141,12 +141,21 @@ def check_output_dir(
     what: str,
     flag: str = "--out",
     keep: tuple[str, ...] = (),
+    inputs: Iterable[str | os.PathLike] = (),
 ) -> Path:
     """The output-folder rule (see the module docstring); ``is_ours(folder)`` recognises a ``what`` saber-sim wrote.
 
     Entries named in ``keep`` (an output's own inputs, kept when it is replaced) do not count.
+    An ``out`` that holds one of the command's ``inputs`` outside those entries is refused:
+    replacing it would delete that input.
     """
     out = Path(out)
+    for given in inputs:
+        inside = _inside(Path(given), out)
+        if inside is not None and (not inside.parts or inside.parts[0] not in keep):
+            raise UserError(
+                f"{flag} {out} holds the input {given}, which writing {out} would delete; choose another {flag}"
+            )
     if out.is_symlink():
         raise UserError(f"{out} is a symbolic link; give {flag} the real folder")
     if out.exists() and not out.is_dir():
@@ -161,6 +170,14 @@ def check_output_dir(
             )
     check_writable(out, flag)
     return out
+
+
+def _inside(path: Path, folder: Path) -> Path | None:
+    """``path`` relative to ``folder`` if it is ``folder`` or lies below it (links resolved), else None."""
+    try:
+        return path.resolve().relative_to(folder.resolve())
+    except ValueError:
+        return None
 
 
 @contextmanager

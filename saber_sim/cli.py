@@ -277,7 +277,7 @@ def cmd_evaluate(args) -> int:
     from saber_sim.training import train_runs
 
     _set_threads(args.threads)
-    check_out(args.out, args.overwrite)
+    check_out(args.out, args.overwrite, inputs=[args.data, *args.runs, *args.scores])
     runs = list(args.runs)
     if args.models:
         runs += train_runs(
@@ -361,11 +361,14 @@ def _add_stress(sub) -> None:
 def cmd_stress(args) -> int:
     from saber_sim.stress import stress_markdown, stress_test
 
-    sections = {}
+    sections, extra_files = {}, None
     if args.closed_loop:
         from functools import partial
 
         from saber_sim.closed_loop import closed_loop_section
+        from saber_sim.closed_loop_report import closed_loop_files, closed_loop_markdown
+
+        extra_files = closed_loop_files
 
         sections["closed_loop"] = partial(
             closed_loop_section,
@@ -386,14 +389,11 @@ def cmd_stress(args) -> int:
         sections=sections,
         overwrite=args.overwrite,
         plugin_folder=Path.cwd(),
+        extra_files=extra_files,
     )
     print(stress_markdown(report))
     if "closed_loop" in report:
-        from saber_sim.closed_loop_report import closed_loop_markdown, write_files
-
         print(closed_loop_markdown(report["closed_loop"]))
-        if args.out:
-            write_files(report["closed_loop"], Path(args.out))
     if args.out:
         print(f"outputs in {args.out}")
     return 0
@@ -459,8 +459,9 @@ def cmd_closed_loop(args) -> int:
     from saber_sim.training import detector_and_preset
 
     detector, preset = detector_and_preset(args.checkpoint, args.model, args.preset)
+    inputs = [path for path in (args.checkpoint, args.alarm) if path]
     if args.out:
-        check_out(args.out, args.overwrite)  # before the long run
+        check_out(args.out, args.overwrite, inputs)  # before the long run
     report = closed_loop_eval(
         detector,
         preset,
@@ -478,7 +479,7 @@ def cmd_closed_loop(args) -> int:
     )
     print(closed_loop_markdown(report))
     if args.out:
-        write_outputs(report, args.out, overwrite=args.overwrite)
+        write_outputs(report, args.out, overwrite=args.overwrite, inputs=inputs)
         print(f"outputs in {args.out}")
     return 0
 

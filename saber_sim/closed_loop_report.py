@@ -7,13 +7,13 @@ from __future__ import annotations
 
 import json
 import os
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
 
 from saber_sim.alarms import MIN_EVENTS, AlarmRule
-from saber_sim.atomic import check_output_dir, output_dir, write_text
+from saber_sim.atomic import atomic_dir, check_output_dir, write_text
 from saber_sim.closed_loop import EGOS, FORMAT, Setup, count_alarms, detections, hours_of
 from saber_sim.jsonable import plain
 
@@ -266,18 +266,28 @@ def write_files(report: dict, folder: str | os.PathLike) -> list[Path]:
     ]
 
 
-def check_out(out: str | os.PathLike, overwrite: bool = False) -> Path:
-    """The output-folder rule for a closed-loop output, checked before the long run (see :mod:`saber_sim.atomic`)."""
-    return check_output_dir(out, overwrite, is_closed_loop_output, "closed-loop output")
+def check_out(out: str | os.PathLike, overwrite: bool = False, inputs: Iterable[str | os.PathLike] = ()) -> Path:
+    """The output-folder rule for a closed-loop output, checked before the long run (see :mod:`saber_sim.atomic`).
+
+    ``inputs``: the files the run reads (checkpoint, alarm rule); an ``out`` holding one is refused.
+    """
+    return check_output_dir(out, overwrite, is_closed_loop_output, "closed-loop output", inputs=inputs)
 
 
-def write_outputs(report: dict, out: str | os.PathLike, overwrite: bool = False) -> Path:
+def closed_loop_files(report: dict, folder: Path) -> list[Path]:
+    """:func:`write_files` of a stress report's closed-loop section."""
+    return write_files(report["closed_loop"], folder)
+
+
+def write_outputs(
+    report: dict, out: str | os.PathLike, overwrite: bool = False, inputs: Iterable[str | os.PathLike] = ()
+) -> Path:
     """The run's output folder, published whole: :func:`write_files` in a temporary folder, then moved in.
 
     An existing ``out`` is refused, or with ``overwrite`` replaced, and only if it is a
     closed-loop output (it holds a ``closed_loop.json`` of this format): never another folder.
     """
-    with output_dir(out, overwrite, is_closed_loop_output, "closed-loop output") as tmp:
+    with atomic_dir(check_out(out, overwrite, inputs)) as tmp:
         write_files(report, tmp)
     return Path(out)
 

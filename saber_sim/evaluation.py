@@ -10,11 +10,14 @@ Outputs in ``out/``:
   and ``vehicle_scores.parquet`` (per vehicle per step), so anyone can recompute the
   metrics; outside scores with the same columns join the tables (``extra_scores``);
 - ``roc.png``, ``episodes/*.png`` (trajectories by label with the score curve) and
-  ``latent.png`` (the latent space of the test windows, for models that expose one).
+  ``latent_<model>_seed<k>.png`` (the latent space of the test windows, for the first run of a
+  model that exposes one).
 """
 
 from __future__ import annotations
 
+import re
+from collections.abc import Iterable
 from pathlib import Path
 
 import numpy as np
@@ -45,6 +48,17 @@ FORMAT = "saber-sim-evaluation-v1"  #: ``metrics.json["format"]`` of an evaluati
 RUNS = "runs"  #: the folder of an evaluation's own trained runs (``evaluate --models``)
 #: hidden file marking a folder as an evaluation's, also while its outputs are being moved in
 MARKER = ".saber-sim-evaluation"
+#: the entries an evaluation writes, besides ``latent_<model>_seed<k>.png``
+OUTPUTS = (
+    "metrics.json",
+    "table1.md",
+    "table3.md",
+    "table3_intensity.md",
+    "scores.parquet",
+    "vehicle_scores.parquet",
+    "roc.png",
+    "episodes",
+)
 
 
 def score_runs(meta: dict, tensors: FrameTensors, runs: list[str | Path]) -> tuple[pd.DataFrame, pd.DataFrame, dict]:
@@ -109,7 +123,7 @@ def evaluate(
     folder and moved in with ``metrics.json`` last, so ``out`` holds a ``metrics.json`` only
     beside a complete set of outputs.
     """
-    check_out(out, overwrite)
+    check_out(out, overwrite, inputs=[data, *runs, *extra_scores])
     meta = read_meta(data)
     test = read_dataset(data, ("test",))["test"]
     if episodes is not None:
@@ -154,9 +168,24 @@ def evaluate(
     return {"table1": t1, "table3": t3, "table3_intensity": t3i, "report": report}
 
 
-def check_out(out: str | Path, overwrite: bool = False) -> Path:
-    """Check ``out`` against the output-folder rule (see :func:`evaluate`) before any work; returns it."""
-    return check_output_dir(out, overwrite, is_evaluation, "evaluation", keep=(RUNS, MARKER))
+def check_out(out: str | Path, overwrite: bool = False, inputs: Iterable[str | Path] = ()) -> Path:
+    """Check ``out`` against the output-folder rule (see :func:`evaluate`) before any work; returns it.
+
+    ``inputs``: the dataset, runs and score files to evaluate; an ``out`` holding one is refused,
+    and so is an evaluation to be replaced that holds entries no evaluation writes (someone's files).
+    """
+    out = check_output_dir(out, overwrite, is_evaluation, "evaluation", keep=(RUNS, MARKER), inputs=inputs)
+    foreign = sorted(p.name for p in out.iterdir() if not _is_output_entry(p.name)) if out.is_dir() else []
+    if foreign:
+        raise UserError(
+            f"{out} holds files an evaluation does not write ({', '.join(foreign[:3])}"
+            f"{', ...' if len(foreign) > 3 else ''}), which --overwrite would delete; choose another --out"
+        )
+    return out
+
+
+def _is_output_entry(name: str) -> bool:
+    return name in (*OUTPUTS, RUNS, MARKER) or re.fullmatch(r"latent_.+_seed-?\d+\.png", name) is not None
 
 
 def is_evaluation(folder: str | Path) -> bool:

@@ -253,6 +253,7 @@ def stress_test(
     sections: Mapping[str, ReportSection] | None = None,
     overwrite: bool = False,
     plugin_folder: str | Path | None = None,
+    extra_files: Callable[[dict, Path], object] | None = None,
 ) -> dict:
     """Score the run at ``checkpoint`` on new episodes of the plug-in ``behaviour_spec``; returns the report.
 
@@ -266,12 +267,13 @@ def stress_test(
     the frame counts, the AUROC per intensity bin and one entry per item of ``sections``.
     ``out`` follows the output-folder rule of :mod:`saber_sim.atomic` (``overwrite`` replaces
     only an earlier stress report) and is checked before any work; the plug-in's module is
-    looked up as :func:`load_behaviour` says, in ``plugin_folder``.
+    looked up as :func:`load_behaviour` says, in ``plugin_folder``. ``extra_files(report, folder)``
+    writes more files into the output folder before it is published (e.g. a section's plots).
     """
     _check_counts(episodes, normal_episodes)
     entropy = episode_entropy(seed)
     if out is not None:
-        check_output_dir(out, overwrite, is_stress_report, "stress report")
+        check_output_dir(out, overwrite, is_stress_report, "stress report", inputs=[checkpoint])
     path, ckpt = load_finished_run(checkpoint)
     meta = ckpt.get("dataset") or {}
     base = trained_preset(ckpt, path)
@@ -324,6 +326,8 @@ def stress_test(
             write_json(tmp / "metrics.json", report)
             write_text(tmp / "metrics.md", stress_markdown(report))
             write_parquet(tmp / "scores.parquet", scores)
+            if extra_files is not None:
+                extra_files(report, tmp)
     return report
 
 

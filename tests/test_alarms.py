@@ -111,8 +111,9 @@ def test_a_rule_round_trips_and_refuses_another_detector(tmp_path):
     other = CVM(window=10)
     with pytest.raises(ValueError, match="calibrate one for this detector"):
         rule.check_for(other)
-    (tmp_path / "bad.json").write_text(json.dumps({"format": "nope"}))
-    with pytest.raises(ValueError, match="is not a saber-sim alarm rule"):
-        AlarmRule.load(tmp_path / "bad.json")
+    for bad in ({"format": "nope"}, [], "rule", {**rule.to_dict(), "calibration": [1]}):
+        (tmp_path / "bad.json").write_text(json.dumps(bad))
+        with pytest.raises(ValueError, match="is not a saber-sim alarm rule"):
+            AlarmRule.load(tmp_path / "bad.json")
     with pytest.raises(FileNotFoundError, match="no alarm rule at"):
         AlarmRule.load(tmp_path / "missing.json")

@@ -316,30 +316,36 @@ def test_cli_closed_loop_writes_its_outputs_and_guards_them(tmp_path, capsys, cl
     assert main(["closed-loop", "--checkpoint", str(tmp_path), "--preset", "tiny"]) == 2
 
 
-def test_stress_cli_reports_closed_loop_figures_when_asked(tiny_dataset, tmp_path, closed_loop_sizes):
+def test_stress_cli_reports_closed_loop_figures_when_asked(tiny_dataset, tmp_path, closed_loop_sizes, monkeypatch):
+    import saber_sim.closed_loop_report
     from saber_sim.training import train_run
 
     run = train_run("cvm", tiny_dataset, tmp_path / "cvm", progress=False)
     out = tmp_path / "stress"
-    code = main(
-        [
-            "stress",
-            "--checkpoint",
-            str(run),
-            "--anomaly",
-            "policies.extra_anomalies:SuddenBraking",
-            "--episodes",
-            "1",
-            "--normal-episodes",
-            "1",
-            "--closed-loop",
-            *closed_loop_sizes,
-            "--out",
-            str(out),
-            "--no-progress",
-        ]
-    )
-    assert code == 0
+    argv = [
+        "stress",
+        "--checkpoint",
+        str(run),
+        "--anomaly",
+        "policies.extra_anomalies:SuddenBraking",
+        "--episodes",
+        "1",
+        "--normal-episodes",
+        "1",
+        "--closed-loop",
+        *closed_loop_sizes,
+        "--out",
+        str(out),
+        "--no-progress",
+    ]
+
+    def interrupted(*_):
+        raise KeyboardInterrupt
+
+    with monkeypatch.context() as patch:  # the last closed-loop file fails: nothing is published
+        patch.setattr(saber_sim.closed_loop_report, "plot_collisions", interrupted)
+        assert main(argv) == 130 and not out.exists()
+    assert main(argv) == 0
     report = json.loads((out / "metrics.json").read_text())
     closed = report["closed_loop"]
     assert set(closed["classes"]) == {"sudden_braking"} and set(EGOS) <= set(closed["overall"])

@@ -102,6 +102,29 @@ def test_every_output_folder_follows_the_same_rule(tiny_dataset, cvm_run, tmp_pa
     assert picture.read_text() == "my picture"
 
 
+def test_an_output_folder_that_holds_an_input_is_refused_before_any_work(tiny_dataset, cvm_run, tmp_path, capsys):
+    evaluation = tmp_path / "eval"
+    base = ["evaluate", "--data", str(tiny_dataset), "--no-plots", "--out", str(evaluation)]
+    assert main([*base, "--runs", str(cvm_run)]) == 0
+    shipped = shutil.copytree(cvm_run, evaluation / "cvm-seed0")  # a run kept beside its evaluation's metrics.json
+    capsys.readouterr()
+    for argv in (
+        [*base, "--runs", str(shipped), "--overwrite"],
+        ["stress", "--checkpoint", str(shipped), "--anomaly", "Reversing", "--out", str(evaluation), "--overwrite"],
+        ["closed-loop", "--checkpoint", str(shipped), "--out", str(evaluation), "--overwrite"],
+    ):
+        line = fails(capsys, argv)
+        assert f"holds the input {shipped}" in line and "choose another --out" in line
+    assert load_checkpoint(shipped / "checkpoint.pt")["complete"] and (evaluation / "metrics.json").is_file()
+    line = fails(capsys, [*base, "--runs", str(cvm_run), "--overwrite"])  # nor is a folder a user keeps there
+    assert "holds files an evaluation does not write (cvm-seed0)" in line and (shipped / "checkpoint.pt").is_file()
+    runs = evaluation / "runs"  # an evaluation's own runs/ folder is kept when it is replaced
+    runs.mkdir()
+    shipped.rename(runs / "cvm-seed0")
+    assert main([*base, "--runs", str(runs / "cvm-seed0"), "--overwrite"]) == 0
+    assert (runs / "cvm-seed0" / "checkpoint.pt").is_file() and (evaluation / "metrics.json").is_file()
+
+
 def test_outputs_get_the_modes_of_plain_files_and_folders_under_the_umask(tmp_path):
     old = os.umask(0o027)
     try:
