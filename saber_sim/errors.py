@@ -9,7 +9,7 @@ subclasses below are also the matching ``OSError`` types.
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 
 
@@ -23,6 +23,11 @@ class InputMissingError(UserError, FileNotFoundError):
 
 class OutputExistsError(UserError, FileExistsError):
     """An output the command would replace exists (pass ``--overwrite``, or choose another one)."""
+
+
+def listed(names: Sequence[str], most: int = 3) -> str:
+    """``names`` for a message: the first ``most``, comma-separated, then ``...`` if there are more."""
+    return ", ".join(names[:most]) + (", ..." if len(names) > most else "")
 
 
 @contextmanager

@@ -26,7 +26,7 @@ from sklearn.metrics import auc, roc_curve
 
 from saber_sim.atomic import check_output_dir, replace_entries, staging_dir, write_atomic, write_text
 from saber_sim.data.io import dataset_geometry, read_dataset, read_meta
-from saber_sim.errors import InputMissingError, UserError
+from saber_sim.errors import InputMissingError, UserError, listed
 from saber_sim.features import FrameTensors, frame_tensors, gather, window_starts
 from saber_sim.jsonable import json_format, write_json
 from saber_sim.metrics import (
@@ -178,8 +178,8 @@ def check_out(out: str | Path, overwrite: bool = False, inputs: Iterable[str | P
     foreign = sorted(p.name for p in out.iterdir() if not _is_output_entry(p.name)) if out.is_dir() else []
     if foreign:
         raise UserError(
-            f"{out} holds files an evaluation does not write ({', '.join(foreign[:3])}"
-            f"{', ...' if len(foreign) > 3 else ''}), which --overwrite would delete; choose another --out"
+            f"{out} holds files an evaluation does not write ({listed(foreign)}), which --overwrite would delete; "
+            "choose another --out"
         )
     return out
 

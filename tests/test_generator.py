@@ -14,6 +14,7 @@ from saber_sim.data.generator import generate
 from saber_sim.data.io import read_dataset
 from saber_sim.data.presets import MAAD_CLASSES, get_preset, scaled
 from saber_sim.data.schema import COLUMNS
+from saber_sim.errors import UserError
 
 
 def _files(folder):
@@ -170,6 +171,12 @@ def test_a_large_split_is_written_in_parts_and_read_back_equal(tmp_path, monkeyp
     assert len(chunks) == len(parts) and all(list(c.columns) == ["episode_id", "t"] for c in chunks)
     episodes = [set(c["episode_id"]) for c in chunks]
     assert all(not (a & b) for i, a in enumerate(episodes) for b in episodes[i + 1 :])  # whole episodes per part
+    last = tmp_path / "parted" / "train" / parts[-1]
+    stray = last.with_name("part-99999.parquet")
+    last.rename(stray)  # a copy that lost one part and holds one meta.json never recorded
+    for verify in (True, False):
+        with pytest.raises(UserError, match=f"missing: train/{parts[-1]}.*not recorded: train/part-99999"):
+            read_dataset(tmp_path / "parted", ("train",), verify=verify)
 
 
 def test_maad100x_is_maad_times_100_and_scale_keeps_the_class_balance():

@@ -25,7 +25,7 @@ import pyarrow.dataset as pads
 from envs.road import RoadGeometry
 from saber_sim.data.layout import file_sha256, split_files
 from saber_sim.data.schema import DATASET_FORMAT, SPLITS, check_values, conform, value_limits
-from saber_sim.errors import InputMissingError, UserError, user_errors
+from saber_sim.errors import InputMissingError, UserError, listed, user_errors
 from saber_sim.jsonable import json_format
 
 __all__ = [
@@ -144,6 +144,17 @@ def _split_files(folder: str | Path, split: str) -> list[Path]:
     files = split_files(folder, split)
     if not files:
         raise InputMissingError(f"{Path(folder) / split}.parquet is missing or not a file; {REGENERATE}")
+    found = {f.relative_to(folder).as_posix() for f in files}
+    names = read_meta(folder)["files"]
+    recorded = {name for name in names if name == f"{split}.parquet" or name.startswith(f"{split}/")}
+    if found != recorded:
+        missing, extra = sorted(recorded - found), sorted(found - recorded)
+        raise UserError(
+            f"{Path(folder)}: the {split} split's files are not the ones meta.json records"
+            + (f" (missing: {listed(missing)})" if missing else "")
+            + (f" (not recorded: {listed(extra)})" if extra else "")
+            + f"; {REGENERATE}"
+        )
     return files
 
 
