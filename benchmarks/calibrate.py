@@ -14,10 +14,12 @@ from __future__ import annotations
 
 import argparse
 import itertools
+import sys
 
 import numpy as np
 import pandas as pd
 
+from saber_sim.cli import run_reporting_errors
 from saber_sim.data.generator import generate_tables
 from saber_sim.data.presets import customise, get_preset
 from saber_sim.metrics import frame_table, run_metrics
@@ -93,4 +95,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(run_reporting_errors("calibrate.py", main))

@@ -24,11 +24,13 @@ from __future__ import annotations
 
 import argparse
 import math
+import sys
 from pathlib import Path
 
 import numpy as np
 
 from saber_sim.alarms import calibrate, check_rate
+from saber_sim.cli import run_reporting_errors
 from saber_sim.closed_loop import (
     RATES,
     Setup,
@@ -186,4 +188,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(run_reporting_errors("closed_loop.py", main))

@@ -32,11 +32,13 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
 import time
 from dataclasses import dataclass
 
 import torch
 
+from saber_sim.cli import run_reporting_errors
 from saber_sim.data.generator import generate_tables
 from saber_sim.data.presets import customise, get_preset
 from saber_sim.features import FrameTensors, frame_tensors, window_starts
@@ -191,4 +193,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(run_reporting_errors("detector_cost.py", main))

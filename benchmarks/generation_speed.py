@@ -11,11 +11,13 @@ with its default Kinematics observation, the generator runs on the indexed road
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 
 import numpy as np
 
 from envs.divided_highway import DividedHighwayEnv
+from saber_sim.cli import run_reporting_errors
 from saber_sim.data.generator import base_config, episode_tasks, generate_tables, make_env, run_episode, scene_config
 from saber_sim.data.presets import get_preset
 
@@ -69,4 +71,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(run_reporting_errors("generation_speed.py", main))

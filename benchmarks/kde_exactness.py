@@ -13,12 +13,14 @@ from the training codes, where an anomaly score lives.
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 
 import numpy as np
 import torch
 from sklearn.neighbors import KernelDensity
 
+from saber_sim.cli import run_reporting_errors
 from saber_sim.training import load_splits, make_detector
 
 
@@ -60,4 +62,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(run_reporting_errors("kde_exactness.py", main))

@@ -56,6 +56,7 @@ import numpy as np
 import pandas as pd
 import torch
 
+from saber_sim.cli import run_reporting_errors
 from saber_sim.data.io import read_dataset, read_meta
 from saber_sim.evaluation import evaluate
 from saber_sim.features import frame_tensors, gather
@@ -64,7 +65,7 @@ from saber_sim.metrics import frame_table, to_markdown
 from saber_sim.models.kde import GaussianKDE
 from saber_sim.models.stgae import STGAEKDE, STGAEKDEConfig, STGAENet, bivariate_nll, relative_adjacency
 from saber_sim.models.torch_base import to_tensors
-from saber_sim.training import train_run
+from saber_sim.training import CHECKPOINT, train_run
 
 CODE_FILES = ("models", "src", "config", "train_stgae.py", "test_stgae.py", "train_one_class.py")
 CODE_FILES += ("test_one_class.py", "test_linear_model.py")
@@ -388,7 +389,8 @@ def saber_runs(data: Path, out: Path, epochs: int, seed: int) -> list[Path]:
     runs = []
     for name in ("stgae-kde", "cvm"):
         run = out / f"{name}-seed{seed}"
-        train_run(name, data, run, seed=seed, epochs=epochs if name != "cvm" else None, resume=run.exists())
+        resume = (run / CHECKPOINT).exists()  # a run that crashed before its first epoch has a folder only
+        train_run(name, data, run, seed=seed, epochs=epochs if name != "cvm" else None, resume=resume)
         runs.append(run)
     return runs
 
@@ -438,7 +440,7 @@ def main() -> None:
     scores = pd.concat([frame_scores_of(d, export / "test", labels, m, args.seed) for m, d in sources.items()])
     scores_path = args.out / "maad_code_scores.parquet"
     scores.to_parquet(scores_path, index=False)
-    result = evaluate(args.data, runs, args.out / "eval", extra_scores=[scores_path], plots=False)
+    result = evaluate(args.data, runs, args.out / "eval", extra_scores=[scores_path], plots=False, overwrite=True)
     own = {m: json.loads((d / "results.json").read_text()) for m, d in sources.items()}
     report = [
         f"MAAD's code ({args.maad_repo}) and saber-sim on {args.data} (preset {read_meta(args.data)['preset']}), "
@@ -471,4 +473,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(run_reporting_errors("maad_reference.py", main))

@@ -25,6 +25,7 @@ import json
 import math
 import os
 import shutil
+import sys
 import time
 from pathlib import Path
 
@@ -33,6 +34,7 @@ import torch
 
 from saber_sim.atomic import write_atomic
 from saber_sim.cli import main as cli
+from saber_sim.cli import run_reporting_errors
 from saber_sim.evaluation import RUNS
 from saber_sim.models import load_checkpoint
 from saber_sim.training import CHECKPOINT, train_runs
@@ -174,4 +176,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(run_reporting_errors("quality.py", main))

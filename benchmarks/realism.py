@@ -29,11 +29,13 @@ that hold the most abnormal frames here, and with every class weighted equally.
 from __future__ import annotations
 
 import argparse
+import sys
 
 import numpy as np
 import pandas as pd
 from sklearn.metrics import roc_auc_score
 
+from saber_sim.cli import run_reporting_errors
 from saber_sim.data.io import dataset_dt, dataset_geometry, read_dataset
 from saber_sim.data.schema import ABNORMAL, NORMAL
 from saber_sim.metrics import class_order
@@ -338,4 +340,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(run_reporting_errors("realism.py", main))

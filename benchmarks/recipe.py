@@ -41,6 +41,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from saber_sim.cli import run_reporting_errors
 from saber_sim.data.io import read_dataset
 from saber_sim.metrics import frame_table, run_metrics
 from saber_sim.models import detector_class, load_checkpoint
@@ -247,4 +248,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(run_reporting_errors("recipe.py", main))

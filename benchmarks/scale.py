@@ -34,6 +34,7 @@ import numpy as np
 from envs.divided_highway import DividedHighwayEnv
 from envs.road import RoadGeometry
 from saber_sim.backends import Backend, init_ray, run_tasks
+from saber_sim.cli import run_reporting_errors
 from saber_sim.data.generator import (
     ShardTable,
     base_config,
@@ -289,4 +290,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(run_reporting_errors("scale.py", main))

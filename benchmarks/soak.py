@@ -23,6 +23,7 @@ import gymnasium as gym
 import torch
 
 import envs
+from saber_sim.cli import run_reporting_errors
 from saber_sim.models import detector_class
 from saber_sim.online import AnomalyScoreWrapper
 
@@ -94,4 +95,4 @@ def main() -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run_reporting_errors("soak.py", main))

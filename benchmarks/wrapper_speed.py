@@ -17,6 +17,7 @@ wrapper <= +25 %, SABeR-VAE scoring <= 2 ms.
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 from collections import defaultdict
 from dataclasses import asdict
@@ -28,6 +29,7 @@ import torch
 
 import envs
 from envs.road import RoadGeometry
+from saber_sim.cli import run_reporting_errors
 from saber_sim.data.recorder import Recorder, StableIds
 from saber_sim.features import frame_tensors
 from saber_sim.models.cvm import CVM
@@ -125,4 +127,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(run_reporting_errors("wrapper_speed.py", main))

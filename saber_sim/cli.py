@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 from saber_sim import __version__
@@ -498,25 +499,34 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    return run_reporting_errors(f"saber-sim {args.command}", lambda: args.func(args))
+
+
+def run_reporting_errors(prog: str, func: Callable[[], int | None]) -> int:
+    """``func()``'s exit status (None: 0); a user's mistake or the machine's error is one line and 2, Ctrl-C 130.
+
+    ``prog`` starts the line: ``<prog>: error: <message>``. Any other exception is a bug and keeps
+    its traceback. Benchmarks run their ``main`` through it too.
+    """
     from envs.config import ConfigError
     from policies.behaviour import BehaviourError, UnknownBehaviourError
 
-    args = build_parser().parse_args(argv)
     try:
-        return args.func(args)
+        return func() or 0
     except (UserError, ConfigError, UnknownBehaviourError, BehaviourError) as err:  # input, config, plug-in
-        return _fail(args.command, str(err))
+        return _fail(prog, str(err))
     except OSError as err:  # the machine's (disk full, read-only, permissions), not the code's
         if err.errno not in ENVIRONMENT_ERRNOS:
             raise
-        return _fail(args.command, f"{err.strerror}: {err.filename}" if err.filename else str(err))
+        return _fail(prog, f"{err.strerror}: {err.filename}" if err.filename else str(err))
     except KeyboardInterrupt:
-        print(f"saber-sim {args.command}: interrupted", file=sys.stderr)
+        print(f"{prog}: interrupted", file=sys.stderr)
         return 130
 
 
-def _fail(command: str, message: str) -> int:
-    print(f"saber-sim {command}: error: {' '.join(message.split())}", file=sys.stderr)
+def _fail(prog: str, message: str) -> int:
+    print(f"{prog}: error: {' '.join(message.split())}", file=sys.stderr)
     return 2
 
 

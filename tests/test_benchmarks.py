@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import importlib.util
+import os
+import subprocess
 import sys
 from pathlib import Path
 
@@ -26,3 +28,11 @@ def test_benchmark_imports_and_prints_its_usage(script, monkeypatch, capsys):
         module.main()
     assert stop.value.code == 0
     assert capsys.readouterr().out.startswith(f"usage: {script.name}")
+
+
+def test_a_benchmark_reports_bad_input_as_one_line(tmp_path):
+    script = Path(__file__).parents[1] / "benchmarks" / "quality.py"
+    argv = [sys.executable, str(script), "--models", "nope", "--data", str(tmp_path / "none"), "--out", str(tmp_path)]
+    done = subprocess.run(argv, capture_output=True, text=True, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    lines = done.stderr.splitlines()
+    assert done.returncode == 2 and len(lines) == 1 and lines[0].startswith("quality.py: error: "), done.stderr
