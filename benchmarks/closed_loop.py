@@ -2,7 +2,7 @@
 
     python benchmarks/closed_loop.py --checkpoint RUN [RUN ...] [--episodes 20] [--calibration-hours 10]
                                      [--normal-hours 2] [--false-alarms-per-hour 1] [--workers 2]
-                                     [--out out/closed_loop] [--rules-only] [--rules-calibration-hours 3]
+                                     [--out out/closed_loop_benchmark] [--rules-only] [--rules-calibration-hours 3]
                                      [--rules-episodes 10]
 
 Part 1 (``--seed``, default 0): every trained run and CVM on the same closed-loop episodes
@@ -41,8 +41,9 @@ from saber_sim.closed_loop import (
     run_all,
     streams,
 )
-from saber_sim.closed_loop_report import closed_loop_markdown, plot_operating_curve, write_files
+from saber_sim.closed_loop_report import closed_loop_markdown, plot_operating_curve, write_outputs
 from saber_sim.data.presets import MAAD_CLASSES
+from saber_sim.errors import UserError
 from saber_sim.models.cvm import CVM
 from saber_sim.training import detector_and_preset
 
@@ -147,7 +148,7 @@ def main() -> None:
     ap.add_argument("--false-alarms-per-hour", type=float, default=1.0)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--out", default="out/closed_loop")
+    ap.add_argument("--out", default="out/closed_loop_benchmark")
     ap.add_argument("--rules-only", action="store_true", help="part 2 only")
     ap.add_argument("--rules-calibration-hours", type=float, default=3.0, help="part 2: [h] of calibration")
     ap.add_argument("--rules-episodes", type=int, default=10, help="part 2: anomaly episodes per class")
@@ -156,7 +157,7 @@ def main() -> None:
     loaded = [detector_and_preset(c) for c in args.checkpoint]
     presets = {p.id for _, p in loaded}
     if len(presets) > 1:
-        raise SystemExit(f"the runs come from different presets {sorted(presets)}; compare runs of one preset")
+        raise UserError(f"the runs come from different presets {sorted(presets)}; compare runs of one preset")
     preset = loaded[0][1] if loaded else detector_and_preset(model="cvm")[1]
     detectors = [d for d, _ in loaded] + [CVM()]
     setup = Setup(preset, tuple(detectors))
@@ -177,7 +178,7 @@ def main() -> None:
         out = Path(args.out)
         for i, rep in enumerate(reports):
             print(closed_loop_markdown(rep))
-            write_files(rep, out / f"{i}-{rep['model']}")
+            write_outputs(rep, out / f"{i}-{rep['model']}", overwrite=True)
             print(f"Targets ({rep['model']}):\n\n| target | measured | met |\n|---|---|---|")
             for name, value, met in targets(rep):
                 print(f"| {name} | {value} | {'yes' if met else 'no'} |")
