@@ -272,17 +272,22 @@ def _add_evaluate(sub) -> None:
 
 
 def cmd_evaluate(args) -> int:
-    from saber_sim.evaluation import RUNS, check_out, evaluate
+    from saber_sim.evaluation import RUNS, check_distinct_runs, check_episodes, check_out, evaluate, read_scores
     from saber_sim.metrics import to_markdown
     from saber_sim.paper import headline, table1_with_paper, table3_with_paper
     from saber_sim.training import train_runs
 
     _set_threads(args.threads)
     check_out(args.out, args.overwrite, inputs=[args.data, *args.runs, *args.scores])
+    models = list(dict.fromkeys(args.models or ()))
+    check_distinct_runs(args.runs, planned=[(m, s) for m in models for s in range(args.seeds)])
+    check_episodes(args.data, args.episodes)
+    for path in args.scores:  # before any training: a bad score file fails now
+        read_scores(path)
     runs = list(args.runs)
-    if args.models:
+    if models:
         runs += train_runs(
-            args.models,
+            models,
             range(args.seeds),
             args.data,
             Path(args.out) / RUNS,
@@ -366,9 +371,10 @@ def cmd_stress(args) -> int:
     if args.closed_loop:
         from functools import partial
 
-        from saber_sim.closed_loop import closed_loop_section
+        from saber_sim.closed_loop import check_drives, closed_loop_section
         from saber_sim.closed_loop_report import closed_loop_files, closed_loop_markdown
 
+        check_drives(args.false_alarms_per_hour, args.calibration_hours, args.normal_hours, args.episodes)
         extra_files = closed_loop_files
 
         sections["closed_loop"] = partial(
@@ -460,7 +466,8 @@ def cmd_closed_loop(args) -> int:
     from saber_sim.training import detector_and_preset
 
     detector, preset = detector_and_preset(args.checkpoint, args.model, args.preset)
-    inputs = [path for path in (args.checkpoint, args.alarm) if path]
+    own_alarm = args.out and args.alarm and Path(args.alarm).resolve() == (Path(args.out) / "alarm.json").resolve()
+    inputs = [path for path in (args.checkpoint, None if own_alarm else args.alarm) if path]  # own: rewritten as is
     if args.out:
         check_out(args.out, args.overwrite, inputs)  # before the long run
     report = closed_loop_eval(

@@ -480,6 +480,32 @@ def closed_loop_eval(
     return closed_loop_compare([detector], preset, behaviours, alarms=[alarm], **options)[0]
 
 
+def check_drives(
+    false_alarms_per_hour: float,
+    calibration_hours: float,
+    normal_hours: float,
+    episodes_per_class: int,
+    calibrating: bool = True,
+) -> float:
+    """The alarm budget [1/h] as a float, or a clear error for a budget or drive lengths that cannot work.
+
+    ``calibrating``: an alarm rule is to be calibrated, which needs :data:`MIN_EVENTS` false
+    alarms' worth of calibration driving. Cheap: run it before any long work.
+    """
+    rate = check_rate(false_alarms_per_hour)
+    for name, value in (("calibration hours", calibration_hours), ("normal hours", normal_hours)):
+        if not (math.isfinite(value) and value > 0):
+            raise UserError(f"{name} must be a number > 0, got {value}")
+    if episodes_per_class < 1:
+        raise UserError(f"episodes per class must be >= 1, got {episodes_per_class}")
+    if calibrating and calibration_hours * rate < MIN_EVENTS:
+        raise UserError(
+            f"{rate:g} false alarms per hour needs at least {MIN_EVENTS / rate:.3g} h of calibration "
+            f"driving, got {calibration_hours:g} h; raise --calibration-hours or the rate"
+        )
+    return rate
+
+
 def closed_loop_compare(
     detectors: Sequence[Detector],
     preset: Preset,
@@ -503,18 +529,10 @@ def closed_loop_compare(
     """
     from saber_sim.closed_loop_report import report
 
-    rate = check_rate(false_alarms_per_hour)
-    for name, value in (("calibration hours", calibration_hours), ("normal hours", normal_hours)):
-        if not (math.isfinite(value) and value > 0):
-            raise UserError(f"{name} must be a number > 0, got {value}")
-    if episodes_per_class < 1:
-        raise UserError(f"episodes per class must be >= 1, got {episodes_per_class}")
     alarms = list(alarms) if alarms is not None else [None] * len(detectors)
-    if calibration_hours * rate < MIN_EVENTS and any(a is None for a in alarms):
-        raise UserError(
-            f"{rate:g} false alarms per hour needs at least {MIN_EVENTS / rate:.3g} h of calibration "
-            f"driving, got {calibration_hours:g} h; raise --calibration-hours or the rate"
-        )
+    rate = check_drives(
+        false_alarms_per_hour, calibration_hours, normal_hours, episodes_per_class, calibrating=None in alarms
+    )
     behaviours = [get_behaviour(b).name for b in behaviours]
     setup = Setup(preset, tuple(detectors), background_vehicles)
     rates = sorted({*map(check_rate, rates), rate})

@@ -17,7 +17,7 @@ Outputs in ``out/``:
 from __future__ import annotations
 
 import re
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -25,7 +25,7 @@ import pandas as pd
 from sklearn.metrics import auc, roc_curve
 
 from saber_sim.atomic import check_output_dir, replace_entries, staging_dir, write_atomic, write_text
-from saber_sim.data.io import dataset_geometry, read_dataset, read_meta
+from saber_sim.data.io import dataset_geometry, iter_split, read_dataset, read_meta
 from saber_sim.errors import InputMissingError, UserError, listed
 from saber_sim.features import FrameTensors, frame_tensors, gather, window_starts
 from saber_sim.jsonable import json_format, write_json
@@ -59,6 +59,27 @@ OUTPUTS = (
     "roc.png",
     "episodes",
 )
+
+
+def check_distinct_runs(runs: Sequence[str | Path], planned: Iterable[tuple[str, int]] = ()) -> None:
+    """Refuse two runs of one model and seed, or one model's runs from different training recipes.
+
+    A table row is a model's mean over seeds, so each (model, seed) must be one run and a row one
+    recipe. ``planned``: the (model, seed) pairs still to be trained (``evaluate --models``).
+    """
+    seen = {key: f"--models {key[0]} (seed {key[1]})" for key in planned}
+    recipes: dict[str, dict[str | None, Path]] = {}
+    for run in runs:
+        path, ckpt = load_finished_run(run)
+        key = (ckpt["model"], int(ckpt.get("seed", 0)))
+        if key in seen:
+            raise UserError(f"{path} and {seen[key]} are both {key[0]} seed {key[1]}; give each model one run per seed")
+        seen[key] = path
+        recipes.setdefault(key[0], {})[ckpt.get("config", {}).get("train", {}).get("recipe")] = path
+    for model, by_recipe in recipes.items():
+        if len(by_recipe) > 1:
+            shown = ", ".join(f"{recipe} ({path})" for recipe, path in by_recipe.items())
+            raise UserError(f"the {model} runs come from different training recipes: {shown}; evaluate them apart")
 
 
 def score_runs(meta: dict, tensors: FrameTensors, runs: list[str | Path]) -> tuple[pd.DataFrame, pd.DataFrame, dict]:
@@ -124,18 +145,13 @@ def evaluate(
     beside a complete set of outputs.
     """
     check_out(out, overwrite, inputs=[data, *runs, *extra_scores])
+    check_distinct_runs(runs)
+    check_episodes(data, episodes)
     meta = read_meta(data)
-    test = read_dataset(data, ("test",))["test"]
-    if episodes is not None:
-        unknown = sorted(set(episodes) - set(test["episode_id"].unique().tolist()))
-        if unknown:
-            ids = sorted(test["episode_id"].unique().tolist())
-            raise UserError(
-                f"--episodes {unknown} are not test episodes of {data}; they run from {ids[0]} to {ids[-1]}"
-            )
     outside = [read_scores(p) for p in extra_scores]
     if not runs and not outside:
         raise UserError("nothing to evaluate: give --runs and/or --scores")
+    test = read_dataset(data, ("test",))["test"]
     tensors = frame_tensors(test, float(meta["dt"]))
     frames, vehicles, detectors = score_runs(meta, tensors, runs)
     scores = pd.concat([frames[SCORE_COLUMNS], *outside], ignore_index=True)
@@ -166,6 +182,16 @@ def evaluate(
         (Path(out) / MARKER).write_text(FORMAT + "\n")
         replace_entries(tmp, Path(out), keep=(RUNS, MARKER), last="metrics.json")
     return {"table1": t1, "table3": t3, "table3_intensity": t3i, "report": report}
+
+
+def check_episodes(data: str | Path, episodes: Iterable[int] | None) -> None:
+    """Refuse ``episodes`` (the ones to plot; None: the default ones) that are not test episodes of ``data``."""
+    if episodes is None:
+        return
+    ids = set().union(*(part["episode_id"].unique().tolist() for part in iter_split(data, "test", ["episode_id"])))
+    unknown = sorted(set(episodes) - ids)
+    if unknown:
+        raise UserError(f"--episodes {unknown} are not test episodes of {data}; they run from {min(ids)} to {max(ids)}")
 
 
 def check_out(out: str | Path, overwrite: bool = False, inputs: Iterable[str | Path] = ()) -> Path:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import copy
 import json
+import shutil
 
 import numpy as np
 import pytest
@@ -305,7 +306,10 @@ def test_cli_closed_loop_writes_its_outputs_and_guards_them(tmp_path, capsys, cl
     rule = AlarmRule.load(out / "alarm.json")
     assert rule.false_alarms_per_hour == 600.0
     assert main(args) == 2 and "exists; pass --overwrite" in capsys.readouterr().err
-    assert main([*args, "--overwrite", "--alarm", str(out / "alarm.json")]) == 0
+    assert main([*args, "--overwrite", "--alarm", str(out / "alarm.json")]) == 0  # the output's own rule, rewritten
+    assert AlarmRule.load(out / "alarm.json") == rule
+    kept = shutil.copy(out / "alarm.json", out / "my_rule.json")
+    assert main([*args, "--overwrite", "--alarm", str(kept)]) == 2 and "holds the input" in capsys.readouterr().err
     foreign = tmp_path / "mine"
     foreign.mkdir()
     (foreign / "notes.txt").write_text("precious")

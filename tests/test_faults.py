@@ -25,12 +25,14 @@ import pyarrow.parquet as pq
 import pytest
 
 import saber_sim.atomic
+import saber_sim.training
 from saber_sim.cli import main
 from saber_sim.data import generator
 from saber_sim.data.io import read_dataset, read_meta
 from saber_sim.data.maad import export_maad
 from saber_sim.errors import UserError
 from saber_sim.models import load_checkpoint
+from saber_sim.models.base import save_checkpoint
 from saber_sim.training import load_splits, make_detector, train_run
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -549,6 +551,39 @@ def test_a_file_where_a_folder_should_be_is_one_line(tiny_dataset, cvm_run, tmp_
     for argv, message in cases:
         assert message in fails(capsys, argv)
     assert blocker.read_text() == "mine"
+
+
+def test_bad_evaluate_and_stress_input_fails_before_any_training_or_episode(
+    tiny_dataset, cvm_run, tmp_path, monkeypatch, capsys
+):
+    trained, episodes = [], []
+    monkeypatch.setattr(saber_sim.training, "train_run", lambda *a, **k: trained.append(a))
+    monkeypatch.setattr(generator, "run_episode", lambda *a: episodes.append(a))
+    out = tmp_path / "eval"
+    evaluate = ["evaluate", "--data", str(tiny_dataset), "--out", str(out), "--models", "cvm"]
+    assert "--episodes [99999] are not test episodes" in fails(capsys, [*evaluate, "--episodes", "99999"])
+    bad_scores = tmp_path / "scores.csv"
+    bad_scores.write_text("episode_id,t\n0,0\n")
+    assert "score file is missing columns" in fails(capsys, [*evaluate, "--scores", str(bad_scores)])
+    line = fails(capsys, [*evaluate, "--runs", str(cvm_run)])
+    assert f"{cvm_run / 'checkpoint.pt'} and --models cvm (seed 0) are both cvm seed 0" in line
+    stress = ["stress", "--checkpoint", str(cvm_run), "--anomaly", "Reversing", "--closed-loop"]
+    line = fails(capsys, [*stress, "--false-alarms-per-hour", "0.5"])  # 3 h of calibration: 1.5 alarms, needs 3
+    assert "needs at least 6 h of calibration driving, got 3 h" in line
+    assert trained == [] and episodes == [] and not out.exists()
+
+
+def test_one_table_row_takes_one_run_per_seed_and_one_recipe(tiny_dataset, tmp_path, capsys):
+    fast = ROOT / "pretrained" / "saber-vae-seed0"
+    paper = tmp_path / "saber-vae-paper"
+    ckpt = load_checkpoint(fast / "checkpoint.pt")
+    ckpt["seed"], ckpt["config"]["train"]["recipe"] = 1, "paper"
+    paper.mkdir()
+    save_checkpoint(ckpt, paper / "checkpoint.pt")
+    argv = ["evaluate", "--data", str(tiny_dataset), "--out", str(tmp_path / "eval"), "--runs"]
+    assert "are both saber-vae seed 0" in fails(capsys, [*argv, str(fast), str(fast)])
+    line = fails(capsys, [*argv, str(fast), str(paper)])
+    assert f"saber-vae runs come from different training recipes: fast ({fast / 'checkpoint.pt'}), paper" in line
 
 
 def test_a_bug_keeps_its_traceback(tmp_path, monkeypatch):
