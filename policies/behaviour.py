@@ -247,8 +247,13 @@ def call_hook(behaviour: type[Behaviour] | Behaviour, hook: str, *args):
 REGISTRY: dict[str, type[Behaviour]] = {}
 
 
+def qualified_name(cls: type) -> str:
+    """``module.QualName`` of a class: how a behaviour is told apart from another of the same name."""
+    return f"{cls.__module__}.{cls.__qualname__}"
+
+
 def register(cls: type[Behaviour]) -> type[Behaviour]:
-    """Class decorator: make a behaviour available by its ``name``."""
+    """Class decorator: make a behaviour available by its ``name`` (a name another class holds is refused)."""
     if not (isinstance(cls, type) and issubclass(cls, Behaviour)):
         raise TypeError(f"{cls!r} is not a Behaviour subclass; subclass policies.behaviour.Behaviour")
     if not cls.name or cls.name != cls.name.lower() or " " in cls.name:
@@ -259,6 +264,11 @@ def register(cls: type[Behaviour]) -> type[Behaviour]:
         raise TypeError(f"{cls.__name__} must implement control(driver)")
     if not cls.layouts:
         raise ValueError(f"{cls.__name__}.layouts must name at least one scene layout")
+    taken = REGISTRY.get(cls.name)
+    if taken is not None and qualified_name(taken) != qualified_name(cls):
+        raise ValueError(
+            f"behaviour name {cls.name!r} is taken by {qualified_name(taken)}; give {cls.__name__} another name"
+        )
     REGISTRY[cls.name] = cls
     return cls
 

@@ -26,11 +26,11 @@ import numpy as np
 import pandas as pd
 
 from envs.layouts import LAYOUTS
-from policies.behaviour import REGISTRY, Behaviour, EgoPlacement, register
+from policies.behaviour import Behaviour, EgoPlacement, qualified_name, register
 from saber_sim.atomic import atomic_dir, check_output_dir, write_text
 from saber_sim.data.generator import generate_tables
 from saber_sim.data.presets import Preset, customise, preset_from_config
-from saber_sim.errors import UserError
+from saber_sim.errors import UserError, user_errors
 from saber_sim.evaluation import write_parquet
 from saber_sim.jsonable import json_format, plain, write_json
 from saber_sim.metrics import INTENSITY_BINS, frame_table, run_metrics, table1, table3, to_markdown
@@ -90,12 +90,8 @@ def load_behaviour(spec: str, folder: str | Path | None = None) -> type[Behaviou
             )
         obj = getattr(obj, part)
     cls = _validated(spec, obj)
-    registered = REGISTRY.get(cls.name)
-    if registered is not None and _qualified(registered) != _qualified(cls):
-        raise UserError(
-            f"{spec}: behaviour name {cls.name!r} is taken by {_qualified(registered)}; give the class another name"
-        )
-    return register(cls)
+    with user_errors(f"{spec}: "):
+        return register(cls)
 
 
 def _import(module_name: str, folder: str | Path | None):
@@ -112,10 +108,6 @@ def _import(module_name: str, folder: str | Path | None):
                 del sys.modules[top]
                 raise
     return importlib.import_module(module_name)
-
-
-def _qualified(cls: type) -> str:
-    return f"{cls.__module__}.{cls.__qualname__}"
 
 
 def _validated(spec: str, obj) -> type[Behaviour]:
@@ -302,7 +294,7 @@ def stress_test(
         "behaviour": {
             "spec": behaviour_spec,
             "name": cls.name,
-            "class": _qualified(cls),
+            "class": qualified_name(cls),
             "layouts": list(cls.layouts),
             "intensity": list(preset.intensity),
         },

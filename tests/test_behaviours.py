@@ -19,7 +19,16 @@ import envs
 import policies.anomalies  # noqa: F401  (registers the built-in behaviours)
 from envs.layouts import LAYOUTS
 from envs.road import RoadGeometry
-from policies.behaviour import IGNORE, IGNORE_AFTER, IGNORE_BEFORE, MAAD_CODES, REGISTRY, Behaviour, get_behaviour
+from policies.behaviour import (
+    IGNORE,
+    IGNORE_AFTER,
+    IGNORE_BEFORE,
+    MAAD_CODES,
+    REGISTRY,
+    Behaviour,
+    get_behaviour,
+    register,
+)
 from saber_sim.data.generator import EpisodeTask, run_episode
 from saber_sim.data.presets import customise, get_preset
 
@@ -106,6 +115,20 @@ def test_all_maad_classes_are_registered_with_fitting_layouts():
     assert get_behaviour("aggressive_overtaking").layouts == ("overtake",)
     assert "side_by_side" in get_behaviour("pushing_aside").layouts
     assert "side_by_side" in get_behaviour("aggressive_reeving").layouts
+
+
+def test_a_built_in_behaviour_cannot_be_replaced_by_another_class():
+    builtin = get_behaviour("wrong_way")
+
+    class Impostor(Behaviour):
+        name, layouts = "wrong_way", ("opposite_outer",)
+
+        def control(self, driver):
+            return driver
+
+    with pytest.raises(ValueError, match="'wrong_way' is taken by policies.anomalies.wrong_way.WrongWay"):
+        register(Impostor)
+    assert get_behaviour("wrong_way") is builtin and register(builtin) is builtin  # the same class again is fine
 
 
 @pytest.mark.parametrize("name", NAMES)
