@@ -115,6 +115,23 @@ def test_precomputed_windows_train_exactly_like_windows_gathered_per_batch(split
         torch.testing.assert_close(runs[1].module.state_dict()[k], v, rtol=0, atol=0)
 
 
+def test_fit_leaves_the_callers_random_state_and_denormal_setting_as_they_were(splits):
+    cls = detector_class("saber-vae")
+    train = {"epochs": 1, "batch_size": 16, "progress": False, "flush_denormal": True}
+    first = cls(cls.Config(**TINY_NET), train=train).fit(splits["train"], splits["val"])
+    torch.manual_seed(123)
+    state = torch.get_rng_state()
+    torch.set_flush_denormal(True)  # the caller's own choice, on
+    try:
+        again = cls(cls.Config(**TINY_NET), train=train).fit(splits["train"], splits["val"])
+        again.decision_function(splits["val"])
+        assert torch.equal(torch.get_rng_state(), state)
+        assert torch.tensor([1e-40]).mul(1.0).item() == 0.0  # still flushing
+    finally:
+        torch.set_flush_denormal(False)
+    assert again.history == first.history  # and training draws the same noise whatever the caller's state
+
+
 def test_warmup_then_cosine_schedule():
     cfg = TrainConfig(epochs=10, warmup_epochs=2, cosine=True)
     factors = [cfg.lr_factor(e) for e in range(10)]

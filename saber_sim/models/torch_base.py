@@ -274,16 +274,22 @@ class WindowSource:
         return WindowTensors(**{f.name: getattr(self.tensors, f.name)[i] for f in fields(WindowTensors)})
 
 
+def _flushing_denormals() -> bool:
+    """Whether torch flushes denormal floats now (torch has no getter: 1e-40 survives a multiplication by 1 or not)."""
+    return bool(torch.tensor([1e-40], dtype=torch.float32).mul(1.0).item() == 0.0)
+
+
 @contextmanager
 def flushed_denormals(enabled: bool) -> Iterator[None]:
-    """Flush denormal floats to zero inside the block (if ``enabled`` and supported), then restore torch's default."""
+    """Flush denormal floats to zero inside the block (if ``enabled`` and supported), then restore the old setting."""
+    before = _flushing_denormals()
     if not (enabled and torch.set_flush_denormal(True)):
         yield
         return
     try:
         yield
     finally:
-        torch.set_flush_denormal(False)
+        torch.set_flush_denormal(before)
 
 
 class TorchDetector(Detector):
@@ -372,20 +378,23 @@ class TorchDetector(Detector):
             )
         opt = cfg.make_optimizer(self.module.parameters())
         shuffle = torch.Generator().manual_seed(cfg.seed)
-        torch.manual_seed(cfg.seed)  # sampling noise in the loss (reparameterisation, dropout)
-        prog = _Progress(opt, cfg.make_scheduler(opt), shuffle, best_state=self._weights())
-        self.history = []
-        if resume is not None:
-            self._resume(prog, resume)
-        self._progress = prog
-        with flushed_denormals(cfg.flush_denormal):
-            self._sources = [self._source(train, starts, cfg.window_cache_mb)]
-            if val is not None:
-                self._sources.append(self._source(val, window_starts(val, self.window), cfg.window_cache_mb))
-            try:
-                self._run_epochs(prog, train, val, starts, on_epoch_end)
-            finally:
-                self._sources = []
+        # the loss's sampling noise (reparameterisation, dropout) draws from torch's global generator,
+        # seeded here and restored afterwards, so a caller's own random state is left as it was
+        with torch.random.fork_rng(devices=[self.device] if self.device.type == "cuda" else []):
+            torch.manual_seed(cfg.seed)
+            prog = _Progress(opt, cfg.make_scheduler(opt), shuffle, best_state=self._weights())
+            self.history = []
+            if resume is not None:
+                self._resume(prog, resume)
+            self._progress = prog
+            with flushed_denormals(cfg.flush_denormal):
+                self._sources = [self._source(train, starts, cfg.window_cache_mb)]
+                if val is not None:
+                    self._sources.append(self._source(val, window_starts(val, self.window), cfg.window_cache_mb))
+                try:
+                    self._run_epochs(prog, train, val, starts, on_epoch_end)
+                finally:
+                    self._sources = []
         self.module.load_state_dict(prog.best_state)
 
     def _run_epochs(
