@@ -37,13 +37,16 @@ class Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
-def _shared(*flags: str) -> argparse.ArgumentParser:
+DEVICE_HELP = "torch device: cpu, cuda or cuda:N (default: cpu)"
+
+
+def _shared(*flags: str, device_help: str = DEVICE_HELP) -> argparse.ArgumentParser:
     """A parent parser with the named shared flags: the one definition of --seed, --device and --no-progress."""
     parent = argparse.ArgumentParser(add_help=False)
     if "seed" in flags:
         parent.add_argument("--seed", type=int, help="random seed, an integer >= 0 (default: 0)")
     if "device" in flags:
-        parent.add_argument("--device", help="torch device: cpu, cuda or cuda:N (default: cpu)")
+        parent.add_argument("--device", help=device_help)
     if "no-progress" in flags:
         parent.add_argument("--no-progress", action="store_true", help="no progress bars")
     return parent
@@ -242,7 +245,7 @@ def _add_evaluate(sub) -> None:
 
     p = sub.add_parser(
         "evaluate",
-        parents=[_shared("device", "no-progress")],
+        parents=[_shared("device", "no-progress", device_help=f"with --models, the training runs' {DEVICE_HELP}")],
         help="score runs on the test split; write the paper's tables, scores and plots",
     )
     p.add_argument("--data", required=True, help="dataset folder")
