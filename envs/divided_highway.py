@@ -35,6 +35,7 @@ from envs.road import RoadGeometry, build_network, edge_of
 from policies.behaviour import Behaviour, EgoPlacement, call_hook, get_behaviour, hook_errors
 from policies.driver import DriverDistribution, NormalDriver
 
+SUBJECT_VID = 0  #: the scene's subject driver (the acting vehicle of an anomaly scene) is spawned first
 AGENT_CRUISE_SPEED = 25.0  # [m/s] the default agent ego's wanted speed (``ego_cruise_speed``)
 
 
@@ -109,7 +110,7 @@ class DividedHighwayEnv(AbstractEnv):
         if placement is not None and placement.slot == "subject":
             subject_slot = subject_with_lane(placement, subject_slot, geo)
         self.road.vehicles = []
-        subject = self._spawn(subject_slot, subject_rng, vid=0)
+        subject = self._spawn(subject_slot, subject_rng, vid=SUBJECT_VID)
         ego = None
         if placement is not None and placement.slot == "partner":
             ego = partner = self._spawn_ego(partner_spot(partner_slot))
@@ -164,7 +165,11 @@ class DividedHighwayEnv(AbstractEnv):
         behaviour.partner = partner
         subject.attach(behaviour)
         self.scene.update(
-            behaviour=cls.name, intensity=behaviour.intensity, onset=behaviour.onset, duration=duration, acting_vid=0
+            behaviour=cls.name,
+            intensity=behaviour.intensity,
+            onset=behaviour.onset,
+            duration=duration,
+            acting_vid=SUBJECT_VID,
         )
         if scene.get("wait_ready") and cls.ready.__func__ is not Behaviour.ready.__func__:
             # the onset becomes the first policy step, at or after the scheduled one, where ready() holds

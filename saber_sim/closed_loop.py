@@ -56,7 +56,7 @@ import numpy as np
 import pandas as pd
 from tqdm.auto import tqdm
 
-from envs.divided_highway import DividedHighwayEnv
+from envs.divided_highway import SUBJECT_VID, DividedHighwayEnv
 from policies.behaviour import NORMAL, Behaviour, get_behaviour
 from policies.ego import TARGET_SPEEDS, PassiveEgo, ReactiveEgo
 from saber_sim.alarms import MIN_EVENTS, AlarmRule, calibrate, check_rate, fingerprint
@@ -227,7 +227,7 @@ def drive_online(wrapper: AnomalyScoreWrapper, ego: ReactiveEgo, episode: Episod
     alarms, labels, min_ttc, t = [], [], math.inf, 0
     while True:
         alarms.append(set(info["anomaly_alarm_vehicles"]))
-        labels.append(info["anomaly_label"] if info["anomaly_acting_vehicle"] == 0 else NORMAL)
+        labels.append(info["anomaly_label"] if info["anomaly_acting_vehicle"] == SUBJECT_VID else NORMAL)
         min_ttc = min(min_ttc, time_to_collision(env.vehicle, env.road.vehicles))
         if env.vehicle.crashed or _over(env, episode):
             break
@@ -235,7 +235,7 @@ def drive_online(wrapper: AnomalyScoreWrapper, ego: ReactiveEgo, episode: Episod
         t += 1
     rec = _record(env, episode, t + 1, min_ttc, None)
     del rec["table"]
-    hit = [i for i, (on, lab) in enumerate(zip(alarms, labels)) if 0 in on and lab != NORMAL]
+    hit = [i for i, (on, lab) in enumerate(zip(alarms, labels)) if SUBJECT_VID in on and lab != NORMAL]
     rec["detection_delay"] = _delay(hit[0] if hit else None, rec["onset"], env)
     return rec
 
@@ -388,7 +388,7 @@ def streams(records: Sequence[dict], which: int = 0, acting_only: bool = False) 
     for r in records:
         df = r["scores"][which]
         if acting_only:
-            df = df[df["vehicle_id"] == 0]
+            df = df[df["vehicle_id"] == SUBJECT_VID]
         for _, g in df.groupby("vehicle_id", sort=True):
             s, lab = np.full(width, np.nan), np.full(width, -1)
             t = g["t"].to_numpy(int)
