@@ -17,7 +17,7 @@ from saber_sim.atomic import check_output_file
 from saber_sim.backends import Backend, run_tasks
 from saber_sim.data.io import is_dataset, iter_split, read_meta
 from saber_sim.data.presets import Preset
-from saber_sim.errors import InputMissingError, OutputExistsError, UserError
+from saber_sim.errors import InputMissingError, OutputExistsError, UserError, listed
 from saber_sim.features import FEATURE_COLUMNS, FrameTensors, concat_frames, frame_tensors
 from saber_sim.jsonable import plain
 from saber_sim.models import detector_class, detector_from_checkpoint, load_checkpoint
@@ -26,6 +26,17 @@ from saber_sim.models.base import RUN_CHECKPOINT, Detector, checkpoint_path
 CHECKPOINT = RUN_CHECKPOINT
 #: dataset meta fields a checkpoint must agree with to score a dataset
 COMPATIBLE = ("preset_name", "preset_version", "dt")
+#: generation-config fields that choose how many episodes and of which classes, not what a scene is like;
+#: all the others must agree too (two customised presets share the name ``<preset>+custom``)
+SELECTION = (
+    "name",
+    "behaviours",
+    "intensity",
+    "train_episodes",
+    "val_episodes",
+    "test_normal_episodes",
+    "test_per_class",
+)
 
 
 def make_detector(
@@ -223,6 +234,14 @@ def check_compatible(ckpt: dict, meta: dict, where: str | Path) -> None:
     if bad:
         pairs = ", ".join(f"{k}: trained {trained.get(k)!r} vs data {meta.get(k)!r}" for k in bad)
         raise UserError(f"{where} does not match the dataset ({pairs}); score data of the preset it was trained on")
+    if "config" in trained and "config" in meta:
+        ours, theirs = trained["config"], meta["config"]
+        differ = sorted(k for k in ours.keys() | theirs.keys() if k not in SELECTION and ours.get(k) != theirs.get(k))
+        if differ:
+            raise UserError(
+                f"{where} was trained on scenes generated with other settings than the dataset's "
+                f"({listed(differ)} differ); score data generated with the settings it was trained on"
+            )
 
 
 def detector_and_preset(

@@ -11,6 +11,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from saber_sim.data.io import read_meta
 from saber_sim.models import available, load_checkpoint, load_detector
 from saber_sim.training import check_compatible, load_splits, train_run
 
@@ -108,6 +109,12 @@ def test_not_a_checkpoint_and_wrong_dataset_are_clear_errors(tmp_path, tiny_data
             {"preset_name": "tiny", "preset_version": 2, "dt": 0.2},
             "run",
         )
+    meta = read_meta(tiny_dataset)
+    more = {**meta, "config": {**meta["config"], "test_per_class": 9, "behaviours": ["wrong_way"]}}
+    check_compatible({"dataset": meta}, more, "run")  # other counts and classes of the same scenes
+    busier = {**meta, "config": {**meta["config"], "background_vehicles": 4, "road": {}}}
+    with pytest.raises(ValueError, match=r"other settings than the dataset's \(background_vehicles, road differ\)"):
+        check_compatible({"dataset": meta}, busier, "run")
 
 
 def test_unknown_model_lists_the_choices(tiny_dataset, tmp_path):
