@@ -187,6 +187,7 @@ def test_maad100x_is_maad_times_100_and_scale_keeps_the_class_balance():
 
     assert get_preset("maad100x").id == "maad100x-v2"
     assert replace(scaled(get_preset("maad"), 100), name="maad100x") == get_preset("maad100x")
+    assert replace(scaled(get_preset("maad"), 4), name="maad4x", version=3) == get_preset("maad4x")
     tiny, tiny3 = get_preset("tiny"), scaled(get_preset("tiny"), 3)
     base = Counter((t.split, t.behaviour) for t in episode_tasks(tiny, 0))
     assert Counter((t.split, t.behaviour) for t in episode_tasks(tiny3, 0)) == {k: 3 * v for k, v in base.items()}

@@ -164,7 +164,17 @@ PRESETS: dict[str, Preset] = {
             road=RoadGeometry(length=1600.0),
             background_range=600.0,
         ),
+        # v2 kept its anomalies a third longer than maad-v2's (duration_scale 1.0); frozen as published
         Preset("maad4x", 2, train_episodes=320, val_episodes=64, test_normal_episodes=100, test_per_class=20),
+        Preset(
+            "maad4x",
+            3,
+            train_episodes=320,
+            val_episodes=64,
+            test_normal_episodes=100,
+            test_per_class=20,
+            duration_scale=0.75,
+        ),
         Preset(
             "maad100x",
             2,
