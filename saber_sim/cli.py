@@ -275,8 +275,10 @@ def _add_evaluate(sub) -> None:
 
 
 def cmd_evaluate(args) -> int:
+    import pandas as pd
+
     from saber_sim.evaluation import RUNS, check_distinct_runs, check_episodes, check_out, evaluate, read_scores
-    from saber_sim.metrics import to_markdown
+    from saber_sim.metrics import frame_sets_note, to_markdown
     from saber_sim.paper import headline, table1_with_paper, table3_with_paper
     from saber_sim.training import train_runs
 
@@ -316,6 +318,9 @@ def cmd_evaluate(args) -> int:
         "\nTable 1 (percent, mean ± std over seeds; the paper's figures on MAAD below each model)\n"
         + to_markdown(table1_with_paper(result["table1"]))
     )
+    note = frame_sets_note(pd.DataFrame(result["report"]["runs"]))
+    if note:
+        print(note + "\n")
     print("Table 3: AUROC per anomaly class (paper: on MAAD)\n" + to_markdown(table3_with_paper(result["table3"])))
     summary = headline(result["table1"], result["table3"])
     if summary:

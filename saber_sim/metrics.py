@@ -263,6 +263,16 @@ def summarise(per_run: pd.DataFrame, values: Sequence[str], by: Sequence[str] = 
     return out[[(v, stat) for v in values for stat in ("mean", "std", "n")]]
 
 
+def frame_sets_note(overall: pd.DataFrame) -> str | None:
+    """A line when the models were measured on different numbers of frames (each on the frames it scores, as
+    MAAD's protocol does), e.g. CVM scoring every episode's first frame that window models leave unscored; else None."""
+    scored = (overall["n_normal"] + overall["n_abnormal"]).groupby(overall["model"], sort=False).agg(["min", "max"])
+    if scored["min"].nunique() == 1 and (scored["min"] == scored["max"]).all():
+        return None
+    counts = ", ".join(f"{m} {lo}" if lo == hi else f"{m} {lo}-{hi}" for m, (lo, hi) in scored.iterrows())
+    return f"Each model is measured on the frames it scores (MAAD's protocol); scored frames: {counts}."
+
+
 def table1(overall: pd.DataFrame) -> pd.DataFrame:
     """The paper's Table 1: rows = models, columns (metric title, mean/std/n), from ``run_metrics()["overall"]``."""
     return summarise(overall, list(METRICS)).rename(columns=METRICS, level=0)

@@ -10,6 +10,7 @@ from saber_sim.metrics import (
     INTENSITY_BINS,
     binary_metrics,
     fpr_at_tpr,
+    frame_sets_note,
     frame_table,
     intensity_bin,
     join_scores,
@@ -226,3 +227,15 @@ def test_run_metrics_tables_and_markdown():
     assert to_markdown(t3).splitlines()[0] == "| group | A | B |"
     ti = table3(runs["intensity"], order=list(INTENSITY_BINS))
     assert list(ti.index) == ["mild", "severe", "Average"]
+
+
+def test_a_note_says_when_models_were_measured_on_different_frames():
+    labels, scores = _two_model_runs()
+    assert frame_sets_note(run_metrics(labels, scores)["overall"]) is None
+    first = scores.groupby("model")["t"].transform("min") == scores["t"]
+    unscored = scores.assign(score=scores["score"].where(~(first & (scores["model"] == "B"))))  # B leaves t=0
+    overall = run_metrics(labels, unscored)["overall"]
+    n = overall.loc[overall.model == "A", ["n_normal", "n_abnormal"]].sum(axis=1).iloc[0]
+    skipped = int(overall.loc[overall.model == "B", "n_unscored"].iloc[0])
+    assert skipped > 0
+    assert frame_sets_note(overall).endswith(f"(MAAD's protocol); scored frames: A {n}, B {n - skipped}.")
