@@ -188,7 +188,8 @@ def check_episodes(data: str | Path, episodes: Iterable[int] | None) -> None:
     """Refuse ``episodes`` (the ones to plot; None: the default ones) that are not test episodes of ``data``."""
     if episodes is None:
         return
-    ids = set().union(*(part["episode_id"].unique().tolist() for part in iter_split(data, "test", ["episode_id"])))
+    parts = iter_split(data, "test", ["episode_id"], verify=False)  # the hashes are checked when the split is read
+    ids = set().union(*(part["episode_id"].unique().tolist() for part in parts))
     unknown = sorted(set(episodes) - ids)
     if unknown:
         raise UserError(f"--episodes {unknown} are not test episodes of {data}; they run from {min(ids)} to {max(ids)}")
