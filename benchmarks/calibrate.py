@@ -12,6 +12,9 @@ in [0.75, 0.92], wrong-way below 0.80, as CVM on MAAD (83.1 and 63.2).
 
 from __future__ import annotations
 
+import saber_sim  # noqa: F401  (first: numpy then loads with its AVX-512 kernels off, saber_sim.portable)
+
+# isort: split
 import argparse
 import itertools
 import sys

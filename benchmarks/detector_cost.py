@@ -30,6 +30,9 @@ flat in train size, at least 5x cheaper than STGAE-KDE's at 16x) are reported, n
 
 from __future__ import annotations
 
+import saber_sim  # noqa: F401  (first: numpy then loads with its AVX-512 kernels off, saber_sim.portable)
+
+# isort: split
 import argparse
 import os
 import sys

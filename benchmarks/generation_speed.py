@@ -10,6 +10,9 @@ with its default Kinematics observation, the generator runs on the indexed road
 
 from __future__ import annotations
 
+import saber_sim  # noqa: F401  (first: numpy then loads with its AVX-512 kernels off, saber_sim.portable)
+
+# isort: split
 import argparse
 import sys
 import time

@@ -21,6 +21,9 @@ N times, generated with ``--workers 2`` (each N is a fresh process; 100 is ~17,6
 
 from __future__ import annotations
 
+import saber_sim  # noqa: F401  (first: numpy then loads with its AVX-512 kernels off, saber_sim.portable)
+
+# isort: split
 import argparse
 import json
 import subprocess

@@ -5,6 +5,10 @@ from __future__ import annotations
 from importlib import metadata, util
 from pathlib import Path
 
+from saber_sim.portable import pin_numpy_kernels
+
+pin_numpy_kernels()  # before anything loads numpy: one dataset per seed on every CPU (saber_sim.portable)
+
 MARKER = "SABER_SIM = True"  #: the line saber-sim's top-level ``envs`` and ``policies`` carry
 
 

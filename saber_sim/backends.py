@@ -31,6 +31,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from saber_sim.errors import UserError
+from saber_sim.portable import portable_numpy_environment
 
 BACKENDS = ("processes", "ray")
 RAY_MISSING = "the ray backend needs Ray, an optional extra: pip install 'saber-sim[ray]'"
@@ -224,12 +225,25 @@ def init_ray(address: str | None = None, num_cpus: int | None = None, **kwargs: 
 
     A local instance runs its workers at the niceness of this process: Ray's default (15) lets any
     other process on the machine preempt them, which slowed local runs on 2 cores by 5-12 %
-    (docs/results.md, Scale).
+    (docs/results.md, Scale). Its workers start with numpy's AVX-512 kernels off
+    (:mod:`saber_sim.portable`), added to any ``runtime_env`` given.
     """
     ray = _import_ray()
     local = {"_system_config": {"worker_niceness": 0}} if address is None else {}
+    # workers import numpy before any task runs: its kernels are pinned through their environment
+    runtime_env = dict(kwargs.pop("runtime_env", None) or {})
+    env_vars = dict(runtime_env.get("env_vars", {}))
+    runtime_env["env_vars"] = {**env_vars, **portable_numpy_environment({**os.environ, **env_vars})}
     try:
-        ray.init(address=address, num_cpus=num_cpus, include_dashboard=False, log_to_driver=False, **local, **kwargs)
+        ray.init(
+            address=address,
+            num_cpus=num_cpus,
+            include_dashboard=False,
+            log_to_driver=False,
+            runtime_env=runtime_env,
+            **local,
+            **kwargs,
+        )
     except ConnectionError as err:
         raise UserError(f"cannot reach the Ray cluster at {address} ({err}); check --address") from None
 

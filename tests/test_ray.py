@@ -19,6 +19,7 @@ import ray
 from saber_sim.backends import Backend, init_ray, run_tasks
 from saber_sim.cli import main
 from saber_sim.data.generator import generate
+from saber_sim.portable import NUMPY_FEATURES_VARIABLE, active_avx512_kernels, avx512_targets
 
 
 @pytest.fixture(scope="module")
@@ -36,6 +37,21 @@ def _files(folder: Path) -> dict[str, bytes]:
 def test_a_local_instance_runs_its_workers_at_this_process_niceness(local_ray):
     niceness = ray.remote(lambda: os.nice(0)).remote()  # os.nice(0) reads the niceness
     assert ray.get(niceness) == os.nice(0)
+
+
+def test_ray_workers_run_numpy_without_avx512_kernels(local_ray):
+    seen = ray.get(ray.remote(lambda: (os.environ.get(NUMPY_FEATURES_VARIABLE), active_avx512_kernels())).remote())
+    assert set(avx512_targets()) <= set(seen[0].split()) and seen[1] == []
+
+
+def test_ray_gets_the_kernel_setting_beside_a_callers_own_runtime_env(monkeypatch):
+    calls = []
+    monkeypatch.setattr(ray, "init", lambda **kwargs: calls.append(kwargs))
+    monkeypatch.setenv(NUMPY_FEATURES_VARIABLE, "AVX2")
+    init_ray(address="ray://head:10001", runtime_env={"env_vars": {"TZ": "UTC"}, "working_dir": "."})
+    runtime_env = calls[0]["runtime_env"]
+    assert runtime_env["working_dir"] == "." and runtime_env["env_vars"]["TZ"] == "UTC"
+    assert runtime_env["env_vars"][NUMPY_FEATURES_VARIABLE].split() == ["AVX2", *avx512_targets()]
 
 
 def test_ray_output_is_byte_identical_to_serial(tmp_path, local_ray, small_preset):

@@ -45,6 +45,7 @@ from saber_sim.data.schema import (
     value_limits,
 )
 from saber_sim.errors import UserError
+from saber_sim.portable import require_portable_numpy
 
 MAX_REDRAWS = 50
 SHARD_VEHICLES = 64  # vehicles x episodes per shard by default: ~1-5 s of work on one core
@@ -227,6 +228,7 @@ class ShardTable:
 
 def run_shard(preset: Preset, tasks: tuple[EpisodeTask, ...]) -> ShardTable:
     """Consecutive episodes of one split, simulated on one env of the preset."""
+    require_portable_numpy()  # here, in the process that simulates: a worker started elsewhere (Ray) too
     env = make_env(preset)
     try:
         tables = [run_episode(preset, task, env) for task in tasks]

@@ -1,0 +1,77 @@
+"""One dataset per seed on every x86-64 machine: numpy's AVX-512 kernels stay off in the simulation.
+
+Where the CPU has AVX-512, numpy computes float64 ``sin``, ``cos``, ``tan``, ``arctan``, ``exp``,
+``log``, ``power`` and others with its own AVX-512 (SVML) kernels; elsewhere with the C library's.
+The two differ in the last bit for some inputs (https://github.com/numpy/numpy/issues/23523), and
+a traffic simulation amplifies one bit into other trajectories: the same preset and seed gave two
+datasets on an AVX-512 Xeon and an AVX2 EPYC. Below AVX-512 the kernels agree with the C library
+(docs/design.md, Reproducibility), so with them off every machine generates the same dataset.
+
+numpy reads ``NPY_DISABLE_CPU_FEATURES`` once, when it is first imported: :func:`pin_numpy_kernels`
+(run by ``import saber_sim``) sets it while numpy is not yet loaded, and
+:func:`require_portable_numpy` refuses to simulate a dataset in a process whose numpy was loaded
+with AVX-512 kernels on. This module imports nothing outside the standard library.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from importlib import metadata
+
+from saber_sim.errors import UserError
+
+NUMPY_FEATURES_VARIABLE = "NPY_DISABLE_CPU_FEATURES"
+#: numpy's AVX-512 dispatch targets, by the names numpy >= 2.4 uses and by those of earlier releases
+#: (numpy warns about a name it does not dispatch on, so each release gets its own)
+AVX512_TARGETS_V24 = ("X86_V4", "AVX512_ICL", "AVX512_SPR")
+AVX512_TARGETS_OLD = (
+    "AVX512F",
+    "AVX512CD",
+    "AVX512_KNL",
+    "AVX512_KNM",
+    "AVX512_SKX",
+    "AVX512_CLX",
+    "AVX512_CNL",
+    "AVX512_ICL",
+    "AVX512_SPR",
+)
+
+
+def avx512_targets() -> tuple[str, ...]:
+    """The AVX-512 dispatch targets of the installed numpy, by its own names (read without importing it)."""
+    major, minor = (int(part) for part in metadata.version("numpy").split(".")[:2])
+    return AVX512_TARGETS_V24 if (major, minor) >= (2, 4) else AVX512_TARGETS_OLD
+
+
+def portable_numpy_environment(environ: dict[str, str] | None = None) -> dict[str, str]:
+    """``{NPY_DISABLE_CPU_FEATURES: ...}``: the variable as ``environ`` (default: this process's) has it, plus
+    numpy's AVX-512 targets. Give it to processes started elsewhere (Ray workers) before they import numpy."""
+    environ = os.environ if environ is None else environ
+    present = environ.get(NUMPY_FEATURES_VARIABLE, "").replace(",", " ").split()
+    return {NUMPY_FEATURES_VARIABLE: " ".join(dict.fromkeys([*present, *avx512_targets()]))}
+
+
+def pin_numpy_kernels() -> None:
+    """Turn numpy's AVX-512 kernels off for this process and its children, if numpy is not loaded yet."""
+    if "numpy" not in sys.modules:
+        os.environ.update(portable_numpy_environment())
+
+
+def active_avx512_kernels() -> list[str]:
+    """numpy's AVX-512 dispatch targets that this process runs (empty where the CPU lacks them or they are off)."""
+    from numpy._core._multiarray_umath import __cpu_dispatch__, __cpu_features__
+
+    return [t for t in __cpu_dispatch__ if (t.startswith("AVX512") or t == "X86_V4") and __cpu_features__.get(t)]
+
+
+def require_portable_numpy() -> None:
+    """A one-line UserError if this process's numpy runs AVX-512 kernels, whose datasets no other CPU reproduces."""
+    active = active_avx512_kernels()
+    if active:
+        value = portable_numpy_environment()[NUMPY_FEATURES_VARIABLE]
+        raise UserError(
+            f"numpy was imported before saber_sim with its AVX-512 kernels on ({' '.join(active)}), which would "
+            "simulate a dataset that machines without AVX-512 do not reproduce; import saber_sim before numpy, or "
+            f"start Python with {NUMPY_FEATURES_VARIABLE}='{value}'"
+        )

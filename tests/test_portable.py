@@ -1,0 +1,99 @@
+"""One dataset per seed on every CPU: ``import saber_sim`` turns numpy's AVX-512 kernels off before numpy
+loads, the kernels below AVX-512 give the same dataset, and a process whose numpy runs AVX-512 kernels is
+refused before it simulates anything."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+from numpy._core._multiarray_umath import __cpu_dispatch__, __cpu_features__
+
+from saber_sim import portable
+from saber_sim.data.generator import generate
+from saber_sim.errors import UserError
+from saber_sim.portable import NUMPY_FEATURES_VARIABLE, avx512_targets, portable_numpy_environment
+
+PROBE = (
+    "import json, os, sys\n"
+    "{first}\n"
+    "from numpy._core._multiarray_umath import __cpu_features__\n"
+    "from saber_sim.portable import active_avx512_kernels\n"
+    "print(json.dumps({{'variable': os.environ.get('NPY_DISABLE_CPU_FEATURES'), 'active': active_avx512_kernels(), "
+    "'features': {{k: bool(v) for k, v in __cpu_features__.items()}}}}))\n"
+)
+
+
+def _probe(first: str, environ: dict[str, str] | None = None) -> dict:
+    """What a fresh interpreter sees after ``first`` (its first imports) and numpy."""
+    env = {k: v for k, v in os.environ.items() if k != NUMPY_FEATURES_VARIABLE}
+    env.update(environ or {})
+    out = subprocess.run(
+        [sys.executable, "-c", PROBE.format(first=first)], env=env, capture_output=True, text=True, check=True
+    )
+    return json.loads(out.stdout)
+
+
+def _lower_dispatch_target() -> str:
+    """A dispatch target below AVX-512 that this CPU runs (every x86-64 CPU with AVX2 has one)."""
+    lower = [t for t in __cpu_dispatch__ if __cpu_features__.get(t) and not t.startswith("AVX512") and t != "X86_V4"]
+    assert lower, f"numpy dispatches nothing below AVX-512 on this CPU ({__cpu_dispatch__})"
+    return lower[0]
+
+
+def test_importing_saber_sim_first_turns_numpy_avx512_kernels_off():
+    seen = _probe("import saber_sim")
+    assert seen["variable"].split() == list(avx512_targets())
+    assert seen["active"] == []
+
+
+def test_the_variable_is_what_numpy_reads_and_a_users_own_value_is_kept():
+    lower = _lower_dispatch_target()
+    seen = _probe("import saber_sim", {NUMPY_FEATURES_VARIABLE: lower})
+    assert seen["variable"].split() == [lower, *avx512_targets()]
+    assert seen["features"][lower] is False  # numpy honoured the variable: that kernel level is off
+
+
+def test_numpy_loaded_first_is_left_as_it_is():
+    assert _probe("import numpy\nimport saber_sim")["variable"] is None
+
+
+def test_the_environment_for_other_processes_merges_without_repeats(monkeypatch):
+    targets = avx512_targets()
+    assert portable_numpy_environment({}) == {NUMPY_FEATURES_VARIABLE: " ".join(targets)}
+    merged = portable_numpy_environment({NUMPY_FEATURES_VARIABLE: f"AVX2,{targets[0]}"})
+    assert merged[NUMPY_FEATURES_VARIABLE].split() == ["AVX2", *targets]
+    monkeypatch.setattr(portable.metadata, "version", lambda name: "2.3.5")
+    assert "AVX512_SKX" in avx512_targets() and "X86_V4" not in avx512_targets()
+    monkeypatch.setattr(portable.metadata, "version", lambda name: "2.4.0rc1")
+    assert avx512_targets() == ("X86_V4", "AVX512_ICL", "AVX512_SPR")
+
+
+def test_numpy_kernels_below_avx512_give_the_same_dataset(tmp_path):
+    script = (
+        "import sys\n"
+        "import saber_sim\n"
+        "from saber_sim.data.generator import generate\n"
+        "from saber_sim.data.presets import customise, get_preset\n"
+        "preset = customise(get_preset('tiny'), train_episodes=2, val_episodes=1, test_normal_episodes=1, "
+        "behaviours=('wrong_way', 'skidding'))\n"
+        "generate(preset, seed=3, out=sys.argv[1], progress=False)\n"
+    )
+    lower = _lower_dispatch_target()
+    hashes = []
+    for name, environ in (("default", {}), ("lower_off", {NUMPY_FEATURES_VARIABLE: lower})):
+        env = {k: v for k, v in os.environ.items() if k != NUMPY_FEATURES_VARIABLE} | environ
+        subprocess.run([sys.executable, "-c", script, str(tmp_path / name)], env=env, check=True)
+        hashes.append(json.loads((tmp_path / name / "meta.json").read_text())["content_hash"])
+    assert hashes[0] == hashes[1]
+
+
+def test_generation_refuses_a_numpy_running_avx512_kernels_and_writes_nothing(tmp_path, monkeypatch, small_preset):
+    monkeypatch.setattr(portable, "active_avx512_kernels", lambda: ["X86_V4"])
+    with pytest.raises(UserError, match="AVX-512 kernels on \\(X86_V4\\).*import saber_sim before numpy") as err:
+        generate(small_preset, seed=0, out=tmp_path / "data", progress=False)
+    assert "\n" not in str(err.value) and NUMPY_FEATURES_VARIABLE in str(err.value)
+    assert not (tmp_path / "data").exists()
