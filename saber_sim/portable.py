@@ -4,8 +4,9 @@ Where the CPU has AVX-512, numpy computes float64 ``sin``, ``cos``, ``tan``, ``a
 ``log``, ``power`` and others with its own AVX-512 (SVML) kernels; elsewhere with the C library's.
 The two differ in the last bit for some inputs (https://github.com/numpy/numpy/issues/23523), and
 a traffic simulation amplifies one bit into other trajectories: the same preset and seed gave two
-datasets on an AVX-512 Xeon and an AVX2 EPYC. Below AVX-512 the kernels agree with the C library
-(docs/design.md, Reproducibility), so with them off every machine generates the same dataset.
+datasets on an Intel Xeon and on an AVX2 AMD EPYC. Below AVX-512 the kernels agree with the C
+library (docs/design.md, Datasets, "On any machine"), so with them off every machine generates the
+same dataset.
 
 numpy reads ``NPY_DISABLE_CPU_FEATURES`` once, when it is first imported: :func:`pin_numpy_kernels`
 (run by ``import saber_sim``) sets it while numpy is not yet loaded, and
