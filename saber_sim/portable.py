@@ -59,11 +59,16 @@ def pin_numpy_kernels() -> None:
         os.environ.update(portable_numpy_environment())
 
 
+def is_avx512_target(name: str) -> bool:
+    """Whether numpy's dispatch target ``name`` is an AVX-512 one, by the names of any numpy release."""
+    return name.startswith("AVX512") or name == "X86_V4"
+
+
 def active_avx512_kernels() -> list[str]:
     """numpy's AVX-512 dispatch targets that this process runs (empty where the CPU lacks them or they are off)."""
     from numpy._core._multiarray_umath import __cpu_dispatch__, __cpu_features__
 
-    return [t for t in __cpu_dispatch__ if (t.startswith("AVX512") or t == "X86_V4") and __cpu_features__.get(t)]
+    return [t for t in __cpu_dispatch__ if is_avx512_target(t) and __cpu_features__.get(t)]
 
 
 def require_portable_numpy() -> None:

@@ -15,7 +15,7 @@ from numpy._core._multiarray_umath import __cpu_dispatch__, __cpu_features__
 from saber_sim import portable
 from saber_sim.data.generator import generate
 from saber_sim.errors import UserError
-from saber_sim.portable import NUMPY_FEATURES_VARIABLE, avx512_targets, portable_numpy_environment
+from saber_sim.portable import NUMPY_FEATURES_VARIABLE, avx512_targets, is_avx512_target, portable_numpy_environment
 
 PROBE = (
     "import json, os, sys\n"
@@ -39,7 +39,7 @@ def _probe(first: str, environ: dict[str, str] | None = None) -> dict:
 
 def _lower_dispatch_target() -> str:
     """A dispatch target below AVX-512 that this CPU runs (every x86-64 CPU with AVX2 has one)."""
-    lower = [t for t in __cpu_dispatch__ if __cpu_features__.get(t) and not t.startswith("AVX512") and t != "X86_V4"]
+    lower = [t for t in __cpu_dispatch__ if __cpu_features__.get(t) and not is_avx512_target(t)]
     assert lower, f"numpy dispatches nothing below AVX-512 on this CPU ({__cpu_dispatch__})"
     return lower[0]
 
