@@ -2,7 +2,7 @@
 
     python benchmarks/recipe.py [--data data/maad] [--model saber-vae] [--seeds 0] [--parts speed,contention,optim]
                                 [--warm-start pretrained/saber-vae-seed0] [--speed-epochs 3] [--compile]
-    python benchmarks/recipe.py --parts spread --seeds 0,1,2,3,4
+    python benchmarks/recipe.py --parts spread --seeds 0,1,2,3,4 [--rows 0,3] [--workers 2]
 
 1. ``speed``: implementation levers, which leave the optimisation as it is. From trained weights
    (``--warm-start``: denormals appear only once the weights have trained), ``--speed-epochs``
@@ -21,9 +21,11 @@
    epoch whose validation loss reaches the paper recipe's best, time per epoch, the wall time to
    that epoch, and what the kept weights detect: their one-step prediction error on the normal
    validation split, and the test split's overall and wrong-way AUROC.
-4. ``spread`` (not in the default parts): the spread over seeds of the fast recipe and of two
-   alternatives (half again as many epochs; half the peak lr),
-   each seed trained from scratch: per run, the last validation loss, the alarm threshold (the
+4. ``spread`` (not in the default parts): the spread over seeds of the fast recipe and of one
+   change of it per row (half again as many epochs; half the peak lr; AdamW with decoupled
+   weight decay 1e-3; twice the batch; a quarter of the clipping norm; the lowest validation
+   loss's weights instead of the last epoch's; ``--rows`` picks rows by index), each seed
+   trained from scratch, ``--workers`` trainings at once: per run, the last validation loss, the alarm threshold (the
    95th percentile of the normal validation frames' scores), the test split's AUROC,
    AUPR-Abnormal and wrong-way AUROC; per recipe, their mean ± std and worst seed; and, within
    each recipe and over all runs, the rank correlation of each validation figure with the test
@@ -40,6 +42,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import multiprocessing
 import os
 import subprocess
 import sys
@@ -96,13 +99,17 @@ def optim_rows(model: str) -> list[tuple[str, dict[str, Any]]]:
 
 
 def spread_rows(model: str) -> list[tuple[str, dict[str, Any]]]:
-    """(row, full TrainConfig overrides) of the spread part: the fast recipe, a longer one, one at half its lr."""
+    """(row, full TrainConfig overrides) of the spread part: the fast recipe, then one change of it per row."""
     fast = detector_class(model).recipes()["fast"]
     longer = fast["epochs"] * 3 // 2
     rows = [
         ("fast recipe", {}),
         (f"fast recipe, {longer} epochs", {"epochs": longer}),
         (f"fast recipe, peak lr {fast['lr'] / 2:g}", {"lr": fast["lr"] / 2}),
+        ("fast recipe, AdamW with weight decay 1e-3", {"optimizer": "adamw", "weight_decay": 1e-3}),
+        (f"fast recipe, batch {2 * fast['batch_size']}", {"batch_size": 2 * fast["batch_size"]}),
+        (f"fast recipe, gradient clipping at {fast['grad_clip'] / 4:g}", {"grad_clip": fast["grad_clip"] / 4}),
+        ("fast recipe, the lowest validation loss's weights", {"keep": "best"}),
     ]
     return [(name, {**fast, **change, "recipe": "fast"}) for name, change in rows]
 
@@ -235,7 +242,10 @@ def optim_part(args, splits) -> None:
 
 def spread_part(args, splits) -> None:
     rows = spread_rows(args.model)
-    print(f"\n## Spread over seeds, {args.model}, seeds {args.seeds}")
+    chosen = args.rows if args.rows is not None else list(range(len(rows)))
+    if not set(chosen) <= set(range(len(rows))):
+        raise UserError(f"--rows: choose among 0-{len(rows) - 1}, got {args.rows}")
+    print(f"\n## Spread over seeds, {args.model}, seeds {args.seeds}, {args.workers} training(s) at once")
     print(
         "(threshold: the 95th percentile of the normal validation frames' scores; test figures are reported, "
         "never used to choose)"
@@ -245,25 +255,38 @@ def spread_part(args, splits) -> None:
         "| wall [s] | load |"
     )
     print("|---|---|---|---|---|---|---|---|---|---|")
-    runs = []
-    for name, train in rows:
-        for seed in args.seeds:
-            start = time.perf_counter()
-            det, _, _ = timed_fit(args.model, splits, dict(train), seed)
-            wall = time.perf_counter() - start
-            finished = [v for t, v in det.history if v is not None and math.isfinite(t) and math.isfinite(v)]
-            epochs = f"{len(finished)}" + ("" if len(finished) == len(det.history) else " (diverged)")
-            val_loss = finished[-1] if finished else math.nan
-            run = {"recipe": name, "seed": seed, "val_loss": val_loss, "threshold": det.threshold_}
-            run.update(test_quality(det, args.data, splits["test"]))
-            runs.append(run)
-            print(
-                f"| {name} | {seed} | {epochs} | {run['val_loss']:.4f} | {run['threshold']:.3f} "
-                f"| {100 * run['auroc']:.1f} | {100 * run['aupr_abnormal']:.1f} | {100 * run['wrong_way']:.1f} "
-                f"| {wall:.0f} | {os.getloadavg()[0]:.2f} |",
-                flush=True,
-            )
+    jobs = [(rows[i][0], rows[i][1], seed) for i in chosen for seed in args.seeds]
+    if args.workers == 1:
+        runs = [spread_run(args.model, args.data, splits, *job) for job in jobs]
+    else:
+        context = multiprocessing.get_context("spawn")
+        with context.Pool(args.workers) as pool:
+            runs = pool.starmap(_spread_run_in_worker, [(args.model, args.data, *job) for job in jobs])
     print_spread(pd.DataFrame(runs))
+
+
+def _spread_run_in_worker(model: str, data: str, name: str, train: dict[str, Any], seed: int) -> dict[str, Any]:
+    """:func:`spread_run` in a pool worker, which reads the splits itself (a second, not worth shipping them)."""
+    return spread_run(model, data, load_splits(data, ("train", "val", "test")), name, train, seed)
+
+
+def spread_run(model: str, data: str, splits, name: str, train: dict[str, Any], seed: int) -> dict[str, Any]:
+    """Train one seed of one spread row from scratch, print its table row and return its figures."""
+    start = time.perf_counter()
+    det, _, _ = timed_fit(model, splits, dict(train), seed)
+    wall = time.perf_counter() - start
+    finished = [v for t, v in det.history if v is not None and math.isfinite(t) and math.isfinite(v)]
+    epochs = f"{len(finished)}" + ("" if len(finished) == len(det.history) else " (diverged)")
+    run = {"recipe": name, "seed": seed, "val_loss": finished[-1] if finished else math.nan}
+    run["threshold"] = det.threshold_
+    run.update(test_quality(det, data, splits["test"]))
+    print(
+        f"| {name} | {seed} | {epochs} | {run['val_loss']:.4f} | {run['threshold']:.3f} "
+        f"| {100 * run['auroc']:.1f} | {100 * run['aupr_abnormal']:.1f} | {100 * run['wrong_way']:.1f} "
+        f"| {wall:.0f} | {os.getloadavg()[0]:.2f} |",
+        flush=True,
+    )
+    return run
 
 
 def print_spread(runs: pd.DataFrame) -> None:
@@ -304,6 +327,8 @@ def main() -> None:
     ap.add_argument(
         "--parts", default="speed,contention,optim", help="comma-separated: speed, contention, optim, spread"
     )
+    ap.add_argument("--rows", type=lambda s: [int(x) for x in s.split(",")], help="spread rows by index (default: all)")
+    ap.add_argument("--workers", type=int, default=1, help="spread: trainings at once, one torch thread each")
     ap.add_argument("--warm-start", help="trained run whose weights the speed parts start from (default: pretrained)")
     ap.add_argument("--speed-epochs", type=int, default=3)
     ap.add_argument("--compile", action="store_true", help="also time torch.compile (its compilation takes minutes)")
