@@ -25,8 +25,9 @@
    change of it per row (half again as many epochs; half the peak lr; AdamW with decoupled
    weight decay 1e-3; twice the batch; a quarter of the clipping norm; the lowest validation
    loss's weights instead of the last epoch's; ``--rows`` picks rows by index), each seed
-   trained from scratch, ``--workers`` trainings at once: per run, the last validation loss, the alarm threshold (the
-   95th percentile of the normal validation frames' scores), the test split's AUROC,
+   trained from scratch, ``--workers`` trainings at once: per run, the last validation loss and
+   its prediction and reconstruction terms (mean errors on the normal validation split), the
+   alarm threshold (the 95th percentile of the normal validation frames' scores), the test split's AUROC,
    AUPR-Abnormal and wrong-way AUROC; per recipe, their mean ± std and worst seed; and, within
    each recipe and over all runs, the rank correlation of each validation figure with the test
    AUROC (whether the validation split could tell a weak seed).
@@ -251,10 +252,10 @@ def spread_part(args, splits) -> None:
         "never used to choose)"
     )
     print(
-        "| recipe | seed | epochs | last val loss | threshold | test AUROC | AUPR-Abnormal | wrong-way AUROC "
-        "| wall [s] | load |"
+        "| recipe | seed | epochs | last val loss | val pred / rec [m] | threshold | test AUROC | AUPR-Abnormal "
+        "| wrong-way AUROC | wall [s] | load |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     jobs = [(rows[i][0], rows[i][1], seed) for i in chosen for seed in args.seeds]
     if args.workers == 1:
         runs = [spread_run(args.model, args.data, splits, *job) for job in jobs]
@@ -279,9 +280,12 @@ def spread_run(model: str, data: str, splits, name: str, train: dict[str, Any], 
     epochs = f"{len(finished)}" + ("" if len(finished) == len(det.history) else " (diverged)")
     run = {"recipe": name, "seed": seed, "val_loss": finished[-1] if finished else math.nan}
     run["threshold"] = det.threshold_
+    terms = det.validation_terms(splits["val"])
+    run["val_pred_m"], run["val_rec_m"] = (det.config.x_scale * terms[t] for t in ("prediction", "reconstruction"))
     run.update(test_quality(det, data, splits["test"]))
     print(
-        f"| {name} | {seed} | {epochs} | {run['val_loss']:.4f} | {run['threshold']:.3f} "
+        f"| {name} | {seed} | {epochs} | {run['val_loss']:.4f} | {run['val_pred_m']:.3f} / {run['val_rec_m']:.3f} "
+        f"| {run['threshold']:.3f} "
         f"| {100 * run['auroc']:.1f} | {100 * run['aupr_abnormal']:.1f} | {100 * run['wrong_way']:.1f} "
         f"| {wall:.0f} | {os.getloadavg()[0]:.2f} |",
         flush=True,

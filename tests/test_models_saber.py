@@ -208,6 +208,23 @@ def test_fit_sets_threshold_calls_hook_and_keeps_best_weights():
     assert det.validation_loss(val) == pytest.approx(min(v for _, v in det.history), rel=1e-6)
 
 
+@pytest.mark.parametrize("name", ["saber-vae", "saber-ae"])
+def test_validation_terms_name_what_the_validation_loss_is_made_of(name):
+    train, val = _frames(seed=0), _frames(n_episodes=2, seed=1)
+    det = _tiny(name).fit(train, val)
+    terms = det.validation_terms(val)
+    variational = name == "saber-vae"
+    kl = {"kl_propagated", "kl_current"} if variational else set()
+    assert set(terms) == {"prediction", "reconstruction"} | kl
+    assert all(np.isfinite(v) and v > 0 for v in terms.values())
+    weighted = terms["prediction"] + terms["reconstruction"]
+    if variational:
+        weighted += det.config.beta1 * terms["kl_propagated"] + det.config.beta2 * terms["kl_current"]
+    assert weighted == pytest.approx(det.validation_loss(val), rel=1e-5)
+    # the prediction term is the score in scaled units: the mean one-step error over the same windows
+    assert terms["prediction"] * det.config.x_scale == pytest.approx(np.nanmean(det.score_vehicles(val)), rel=0.05)
+
+
 def test_same_seed_same_weights():
     frames = _frames()
     a, b, c = (_tiny("saber-vae", seed=s).fit(frames) for s in (0, 0, 1))

@@ -353,18 +353,26 @@ class SaberDetector(TorchDetector):
         return SaberNet(self.config)
 
     def loss(self, module: SaberNet, x: WindowTensors) -> Tensor:
+        terms = self.loss_terms(module, x)
+        total = terms["prediction"] + terms["reconstruction"]
+        if "kl_propagated" in terms:
+            total = total + self.config.beta1 * terms["kl_propagated"] + self.config.beta2 * terms["kl_current"]
+        return total
+
+    def loss_terms(self, module: SaberNet, x: WindowTensors) -> dict[str, Tensor]:
+        """Prediction and reconstruction errors [scaled units] and, if variational, both KL terms (unweighted)."""
         cfg = self.config
         out = module(x, sample=module.training)
         X = x.X.transpose(1, 2) / cfg.x_scale
         observed = x.vehicle_mask[:, :, None]  # (B, N, 1) over steps
-        total = masked_mean(l2(out.x_pred, X[:, :, 1:], eps=1e-8), observed)
-        total = total + masked_mean(l2(out.x_rec[:, :, :-1], X[:, :, :-1], eps=1e-8), observed)
+        terms = {
+            "prediction": masked_mean(l2(out.x_pred, X[:, :, 1:], eps=1e-8), observed),
+            "reconstruction": masked_mean(l2(out.x_rec[:, :, :-1], X[:, :, :-1], eps=1e-8), observed),
+        }
         if out.sigma is not None:
-            total = total + cfg.beta1 * masked_mean(kl_standard_normal(out.mu_next, out.sigma_next), observed)
-            total = total + cfg.beta2 * masked_mean(
-                kl_standard_normal(out.mu[:, :, :-1], out.sigma[:, :, :-1]), observed
-            )
-        return total
+            terms["kl_propagated"] = masked_mean(kl_standard_normal(out.mu_next, out.sigma_next), observed)
+            terms["kl_current"] = masked_mean(kl_standard_normal(out.mu[:, :, :-1], out.sigma[:, :, :-1]), observed)
+        return terms
 
     def errors(self, module: SaberNet, x: WindowTensors) -> Tensor:
         cfg = self.config

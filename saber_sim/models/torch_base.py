@@ -501,6 +501,18 @@ class TorchDetector(Detector):
 
     def validation_loss(self, frames: FrameTensors) -> float:
         """Mean :meth:`loss` over all windows of ``frames``, eval mode (weighted by windows per batch)."""
+        return self._window_means(frames, lambda x: {"loss": self.loss(self.module, x)})["loss"]
+
+    def loss_terms(self, module: nn.Module, x: WindowTensors) -> dict[str, Tensor]:
+        """The named, unweighted terms of :meth:`loss` for a batch (a model without terms: the loss alone)."""
+        return {"loss": self.loss(module, x)}
+
+    def validation_terms(self, frames: FrameTensors) -> dict[str, float]:
+        """Mean of each of :meth:`loss_terms` over all windows of ``frames``, eval mode: which term a
+        validation loss comes from."""
+        return self._window_means(frames, lambda x: self.loss_terms(self.module, x))
+
+    def _window_means(self, frames: FrameTensors, terms: Callable[[WindowTensors], dict[str, Tensor]]) -> dict:
         starts = window_starts(frames, self.window)
         if len(starts) == 0:
             raise UserError(
@@ -509,12 +521,13 @@ class TorchDetector(Detector):
             )
         source = self._source(frames, starts)
         self.module.eval()
-        total = 0.0
+        totals: dict[str, float] = {}
         with torch.no_grad():
             for i in range(0, len(starts), self.eval_batch_size):
                 index = np.arange(i, min(i + self.eval_batch_size, len(starts)))
-                total += self.loss(self.module, source.batch(index)).item() * len(index)
-        return total / len(starts)
+                for name, value in terms(source.batch(index)).items():
+                    totals[name] = totals.get(name, 0.0) + value.item() * len(index)
+        return {name: total / len(starts) for name, total in totals.items()}
 
     def training_state(self) -> dict[str, Any]:
         """Everything :meth:`fit` needs to resume after the last finished epoch (weights_only-safe)."""
