@@ -21,16 +21,16 @@
    epoch whose validation loss reaches the paper recipe's best, time per epoch, the wall time to
    that epoch, and what the kept weights detect: their one-step prediction error on the normal
    validation split, and the test split's overall and wrong-way AUROC.
-4. ``spread`` (not in the default parts): the spread over seeds of the fast recipe and of one
-   change of it per row (half again as many epochs; half the peak lr; AdamW with decoupled
-   weight decay 1e-3; twice the batch; a quarter of the clipping norm; the lowest validation
-   loss's weights instead of the last epoch's; ``--rows`` picks rows by index), each seed
-   trained from scratch, ``--workers`` trainings at once: per run, the last validation loss and
-   its prediction and reconstruction terms (mean errors on the normal validation split), the
-   alarm threshold (the 95th percentile of the normal validation frames' scores), the test split's AUROC,
-   AUPR-Abnormal and wrong-way AUROC; per recipe, their mean ± std and worst seed; and, within
-   each recipe and over all runs, the rank correlation of each validation figure with the test
-   AUROC (whether the validation split could tell a weak seed).
+4. ``spread`` (not in the default parts): the spread over seeds of the fast recipe and of one change
+   of it per row (half again as many epochs; half the peak lr; AdamW with decoupled weight decay
+   1e-3; twice the batch; a quarter of the clipping norm; the lowest validation loss's weights
+   instead of the last epoch's; half the clipping norm; ``--rows`` picks rows by index), each seed
+   trained from scratch, ``--workers`` trainings at once: per run, the last validation loss and its
+   prediction and reconstruction terms (mean errors on the normal validation split), the alarm
+   threshold (the 95th percentile of the normal validation frames' scores), the test split's AUROC,
+   AUPR-Abnormal and wrong-way AUROC; per recipe, their mean ± std and worst seed; and, within each
+   recipe and over all runs, the rank correlation of each validation figure with the test AUROC
+   (whether the validation split could tell a weak seed).
 
 Model selection is the normal validation split's loss throughout; the test metrics are printed,
 never used to choose an epoch or a row.
@@ -111,6 +111,7 @@ def spread_rows(model: str) -> list[tuple[str, dict[str, Any]]]:
         (f"fast recipe, batch {2 * fast['batch_size']}", {"batch_size": 2 * fast["batch_size"]}),
         (f"fast recipe, gradient clipping at {fast['grad_clip'] / 4:g}", {"grad_clip": fast["grad_clip"] / 4}),
         ("fast recipe, the lowest validation loss's weights", {"keep": "best"}),
+        (f"fast recipe, gradient clipping at {fast['grad_clip'] / 2:g}", {"grad_clip": fast["grad_clip"] / 2}),
     ]
     return [(name, {**fast, **change, "recipe": "fast"}) for name, change in rows]
 
@@ -267,7 +268,7 @@ def spread_part(args, splits) -> None:
 
 
 def _spread_run_in_worker(model: str, data: str, name: str, train: dict[str, Any], seed: int) -> dict[str, Any]:
-    """:func:`spread_run` in a pool worker, which reads the splits itself (a second, not worth shipping them)."""
+    """:func:`spread_run` in a pool worker, which reads the splits itself (about a second per job)."""
     return spread_run(model, data, load_splits(data, ("train", "val", "test")), name, train, seed)
 
 
