@@ -512,7 +512,9 @@ class TorchDetector(Detector):
         validation loss comes from."""
         return self._window_means(frames, lambda x: self.loss_terms(self.module, x))
 
-    def _window_means(self, frames: FrameTensors, terms: Callable[[WindowTensors], dict[str, Tensor]]) -> dict:
+    def _window_means(
+        self, frames: FrameTensors, terms: Callable[[WindowTensors], dict[str, Tensor]]
+    ) -> dict[str, float]:
         starts = window_starts(frames, self.window)
         if len(starts) == 0:
             raise UserError(
