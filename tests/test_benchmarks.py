@@ -8,7 +8,10 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
+
+from saber_sim.training import load_splits, make_detector
 
 BENCHMARKS = sorted((Path(__file__).parents[1] / "benchmarks").glob("*.py"))
 
@@ -17,12 +20,17 @@ def test_the_benchmarks_are_found():
     assert {"quality", "recipe", "scale", "closed_loop", "maad_reference"} <= {p.stem for p in BENCHMARKS}
 
 
-@pytest.mark.parametrize("script", BENCHMARKS, ids=lambda p: p.stem)
-def test_benchmark_imports_and_prints_its_usage(script, monkeypatch, capsys):
+def _load(script: Path, monkeypatch):
     spec = importlib.util.spec_from_file_location(f"benchmark_{script.stem}", script)
     module = importlib.util.module_from_spec(spec)
     monkeypatch.setitem(sys.modules, spec.name, module)  # dataclasses look their module up there
     spec.loader.exec_module(module)
+    return module
+
+
+@pytest.mark.parametrize("script", BENCHMARKS, ids=lambda p: p.stem)
+def test_benchmark_imports_and_prints_its_usage(script, monkeypatch, capsys):
+    module = _load(script, monkeypatch)
     monkeypatch.setattr("sys.argv", [script.name, "--help"])
     with pytest.raises(SystemExit) as stop:
         module.main()
@@ -36,3 +44,15 @@ def test_a_benchmark_reports_bad_input_as_one_line(tmp_path):
     done = subprocess.run(argv, capture_output=True, text=True, env={**os.environ, "OMP_NUM_THREADS": "1"})
     lines = done.stderr.splitlines()
     assert done.returncode == 2 and len(lines) == 1 and lines[0].startswith("quality.py: error: "), done.stderr
+
+
+def test_the_reconstruction_split_by_neighbours_adds_up_to_the_runs_reconstruction_error(tiny_dataset, monkeypatch):
+    bench = _load(Path(__file__).parents[1] / "benchmarks" / "reconstruction.py", monkeypatch)
+    val = load_splits(tiny_dataset, ("val",))["val"]
+    det = make_detector("saber-vae", epochs=1, progress=False, eval_batch_size=100_000)  # one batch: the same mean
+    det.fit(load_splits(tiny_dataset, ("train",))["train"], val)
+    e = bench.errors_by_neighbours(det, val)
+    model, zero = det.reconstruction_errors(val)
+    assert e["reconstruction"].mean() == pytest.approx(model, rel=1e-5)
+    assert e["zero"].mean() == pytest.approx(zero, rel=1e-5)
+    assert set(np.unique(e["others"])) <= set(range(val.n_slots)) and len(np.unique(e["others"])) > 1

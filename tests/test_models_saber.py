@@ -225,6 +225,23 @@ def test_validation_terms_name_what_the_validation_loss_is_made_of(name):
     assert terms["prediction"] * det.config.x_scale == pytest.approx(np.nanmean(det.score_vehicles(val)), rel=0.05)
 
 
+def test_a_run_whose_decoder_outputs_zero_is_reported_as_an_untrained_reconstruction():
+    train, val = _frames(seed=0), _frames(n_episodes=2, seed=1)
+    det = _tiny("saber-vae", epochs=1)
+    last = det.module.f_dec[-1]
+    with torch.no_grad():  # the decoder's output layer pinned at zero: every reconstruction is the zero vector
+        last.weight.zero_()
+        last.bias.zero_()
+    last.weight.requires_grad_(False)
+    last.bias.requires_grad_(False)
+    with pytest.warns(RuntimeWarning, match=r"saber-vae seed 0: the reconstruction did not train .* m\)"):
+        det.fit(train, val)
+    model, zero = det.reconstruction_errors(val)
+    assert model == pytest.approx(zero, rel=1e-6)
+    displacement = np.linalg.norm(val.X[val.present], axis=-1)  # [m]
+    assert 0.5 * displacement.mean() < zero < 2 * displacement.mean()
+
+
 def test_same_seed_same_weights():
     frames = _frames()
     a, b, c = (_tiny("saber-vae", seed=s).fit(frames) for s in (0, 0, 1))

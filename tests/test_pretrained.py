@@ -63,6 +63,13 @@ def test_a_regenerated_preset_reproduces_a_shipped_runs_test_auroc(maad):
         assert measured[metric] == pytest.approx(recorded[metric], abs=1e-6)
 
 
+def test_every_shipped_run_has_trained_its_reconstruction(maad):
+    val = frame_tensors(read_dataset(maad, ("val",))["val"], float(read_meta(maad)["dt"]))
+    for run in RUNS:
+        model, zero = load_detector(run).reconstruction_errors(val)
+        assert model < 0.6 * zero, f"{run.name}: reconstruction {model:.2f} m against an all-zero output's {zero:.2f} m"
+
+
 def test_stress_and_closed_loop_take_a_shipped_run_folder(tmp_path, capsys, closed_loop_sizes):
     run = str(PRETRAINED / "saber-vae-seed0")
     stress = ["stress", "--checkpoint", run, "--anomaly", "policies.extra_anomalies:SuddenBraking"]

@@ -29,15 +29,26 @@ previous window's embeddings.
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from saber_sim.features import WindowBatch
-from saber_sim.models.torch_base import ModelConfig, TorchDetector, WindowTensors, l2, masked_mean, to_tensors
+from saber_sim.features import FrameTensors, WindowBatch
+from saber_sim.models.torch_base import (
+    EpochCallback,
+    ModelConfig,
+    TorchDetector,
+    WindowTensors,
+    flushed_denormals,
+    l2,
+    masked_mean,
+    to_tensors,
+)
 
 MIN_SIGMA = 1e-4  #: floor of every latent standard deviation [scaled units]
 PROPAGATIONS = ("koopman", "mlp", "lstm")
@@ -361,18 +372,60 @@ class SaberDetector(TorchDetector):
 
     def loss_terms(self, module: SaberNet, x: WindowTensors) -> dict[str, Tensor]:
         """Prediction and reconstruction errors [scaled units] and, if variational, both KL terms (unweighted)."""
+        observed = x.vehicle_mask[:, :, None]  # (B, N, 1) over steps
+        return {name: masked_mean(values, observed) for name, values in self.step_errors(module, x).items()}
+
+    def step_errors(self, module: SaberNet, x: WindowTensors) -> dict[str, Tensor]:
+        """Each loss term per vehicle and step, ``(B, N, T'-1)`` [scaled units], unmasked: the prediction error of
+        steps 1.., the reconstruction error of steps ..T'-2 and, if variational, both KL terms."""
         cfg = self.config
         out = module(x, sample=module.training)
         X = x.X.transpose(1, 2) / cfg.x_scale
-        observed = x.vehicle_mask[:, :, None]  # (B, N, 1) over steps
-        terms = {
-            "prediction": masked_mean(l2(out.x_pred, X[:, :, 1:], eps=1e-8), observed),
-            "reconstruction": masked_mean(l2(out.x_rec[:, :, :-1], X[:, :, :-1], eps=1e-8), observed),
+        errors = {
+            "prediction": l2(out.x_pred, X[:, :, 1:], eps=1e-8),
+            "reconstruction": l2(out.x_rec[:, :, :-1], X[:, :, :-1], eps=1e-8),
         }
         if out.sigma is not None:
-            terms["kl_propagated"] = masked_mean(kl_standard_normal(out.mu_next, out.sigma_next), observed)
-            terms["kl_current"] = masked_mean(kl_standard_normal(out.mu[:, :, :-1], out.sigma[:, :, :-1]), observed)
-        return terms
+            errors["kl_propagated"] = kl_standard_normal(out.mu_next, out.sigma_next)
+            errors["kl_current"] = kl_standard_normal(out.mu[:, :, :-1], out.sigma[:, :, :-1])
+        return errors
+
+    def reconstruction_errors(self, frames: FrameTensors) -> tuple[float, float]:
+        """Mean reconstruction error over ``frames``' windows and that of an all-zero output [m].
+
+        A run whose error is no lower than the all-zero output's has an untrained reconstruction half.
+        """
+        scale = self.config.x_scale
+
+        def terms(x: WindowTensors) -> dict[str, Tensor]:
+            X = x.X.transpose(1, 2)[:, :, :-1] / scale
+            zero = masked_mean(l2(torch.zeros_like(X), X), x.vehicle_mask[:, :, None])
+            return {"model": self.loss_terms(self.module, x)["reconstruction"], "zero": zero}
+
+        means = self._window_means(frames, terms)
+        return scale * means["model"], scale * means["zero"]
+
+    def _fit(
+        self,
+        train: FrameTensors,
+        val: FrameTensors | None,
+        on_epoch_end: EpochCallback | None = None,
+        resume: dict[str, Any] | None = None,
+    ) -> None:
+        """:meth:`TorchDetector._fit`, then a warning if the validation split shows the reconstruction untrained."""
+        super()._fit(train, val, on_epoch_end, resume)
+        if val is None:
+            return
+        with flushed_denormals(self.train_config.flush_denormal):
+            model, zero = self.reconstruction_errors(val)
+        if model >= zero:
+            warnings.warn(
+                f"{self.name} seed {self.train_config.seed}: the reconstruction did not train (validation error "
+                f"{model:.2f} m, an all-zero output's {zero:.2f} m): the run predicts without the paper's "
+                "reconstruction; after a full budget, train another seed",
+                RuntimeWarning,
+                stacklevel=3,
+            )
 
     def errors(self, module: SaberNet, x: WindowTensors) -> Tensor:
         cfg = self.config
