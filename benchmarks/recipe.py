@@ -24,7 +24,9 @@
 4. ``spread`` (not in the default parts): the spread over seeds of the fast recipe and of one change
    of it per row (half again as many epochs; half the peak lr; AdamW with decoupled weight decay
    1e-3; twice the batch; a quarter of the clipping norm; the lowest validation loss's weights
-   instead of the last epoch's; half the clipping norm; ``--rows`` picks rows by index), each seed
+   instead of the last epoch's; half the clipping norm; a one-cycle shape, the warm-up stretched to 30 % of
+   the epochs; displacements scaled in metres instead of 5 m, the clipping norm scaled alike; ``--rows``
+   picks rows by index), each seed
    trained from scratch, ``--workers`` trainings at once: per run, the last validation loss and its
    prediction and reconstruction terms (mean errors on the normal validation split), the alarm
    threshold (the 95th percentile of the normal validation frames' scores), the test split's AUROC,
@@ -48,6 +50,7 @@ import os
 import subprocess
 import sys
 import time
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -103,6 +106,8 @@ def spread_rows(model: str) -> list[tuple[str, dict[str, Any]]]:
     """(row, full TrainConfig overrides) of the spread part: the fast recipe, then one change of it per row."""
     fast = detector_class(model).recipes()["fast"]
     longer = fast["epochs"] * 3 // 2
+    one_cycle = round(0.3 * fast["epochs"])  # torch's OneCycleLR rises over its first 30 %
+    x_scale = detector_class(model).Config().x_scale  # the loss is in x_scale units: clip at the same norm in metres
     rows = [
         ("fast recipe", {}),
         (f"fast recipe, {longer} epochs", {"epochs": longer}),
@@ -112,6 +117,11 @@ def spread_rows(model: str) -> list[tuple[str, dict[str, Any]]]:
         (f"fast recipe, gradient clipping at {fast['grad_clip'] / 4:g}", {"grad_clip": fast["grad_clip"] / 4}),
         ("fast recipe, the lowest validation loss's weights", {"keep": "best"}),
         (f"fast recipe, gradient clipping at {fast['grad_clip'] / 2:g}", {"grad_clip": fast["grad_clip"] / 2}),
+        (f"fast recipe, one-cycle shape (warm-up {one_cycle} epochs)", {"warmup_epochs": one_cycle}),
+        (
+            f"fast recipe, displacements in metres (x_scale 1), clipping at {fast['grad_clip'] * x_scale:g}",
+            {"model_config": {"x_scale": 1.0}, "grad_clip": fast["grad_clip"] * x_scale},
+        ),
     ]
     return [(name, {**fast, **change, "recipe": "fast"}) for name, change in rows]
 
@@ -122,8 +132,10 @@ def timed_fit(model: str, splits, train: dict[str, Any], seed: int, warm: dict |
     before = torch.get_num_threads()
     torch.set_num_threads(threads)
     try:
-        recipe = train.pop("recipe", "paper")
+        recipe, config = train.pop("recipe", "paper"), train.pop("model_config", {})
         det = make_detector(model, seed=seed, progress=False, recipe=recipe, **train)
+        if config:
+            det = type(det)(replace(det.config, **config), det.train_config)
         if warm is not None:
             det.module.load_state_dict(warm)
         compile_s = 0.0
