@@ -24,10 +24,10 @@
 4. ``spread`` (not in the default parts): the spread over seeds of the fast recipe and of one change
    of it per row (half again as many epochs; half the peak lr; AdamW with decoupled weight decay
    1e-3; twice the batch; a quarter of the clipping norm; the lowest validation loss's weights
-   instead of the last epoch's; half the clipping norm; a one-cycle shape, the warm-up stretched to 30 % of
-   the epochs; displacements scaled in metres instead of 5 m, the clipping norm scaled alike; ``--rows``
-   picks rows by index), each seed
-   trained from scratch, ``--workers`` trainings at once: per run, the last validation loss and its
+   instead of the last epoch's; half the clipping norm; a one-cycle shape, the warm-up stretched
+   to 30 % of the epochs; the other displacement scale, metres or units of 5 m, the clipping norm
+   scaled alike; ``--rows`` picks rows by index), each seed trained from scratch, ``--workers``
+   trainings at once: per run, the last validation loss and its
    prediction and reconstruction terms (mean errors on the normal validation split), the alarm
    threshold (the 95th percentile of the normal validation frames' scores), the test split's AUROC,
    AUPR-Abnormal and wrong-way AUROC; per recipe, their mean ± std and worst seed; and, within each
@@ -86,6 +86,7 @@ def optim_rows(model: str) -> list[tuple[str, dict[str, Any]]]:
         (f"lr {fast['lr']:g}, {fast['epochs']} epochs, constant", {"lr": fast["lr"], **budget}),
         (f"+ batch {fast['batch_size']}", {"batch_size": fast["batch_size"]}),
         (f"+ warm-up {fast['warmup_epochs']} epochs, cosine", {"warmup_epochs": fast["warmup_epochs"], "cosine": True}),
+        *[(f"+ {k} {v:g}", {"model_config": {k: v}}) for k, v in cls.recipe_configs.get("fast", {}).items()],
         (f"+ gradient clipping at {fast['grad_clip']:g}", {"grad_clip": fast["grad_clip"]}),
         ("+ keep the last epoch's weights (the fast recipe)", {"keep": fast["keep"]}),
     ]:
@@ -107,7 +108,11 @@ def spread_rows(model: str) -> list[tuple[str, dict[str, Any]]]:
     fast = detector_class(model).recipes()["fast"]
     longer = fast["epochs"] * 3 // 2
     one_cycle = round(0.3 * fast["epochs"])  # torch's OneCycleLR rises over its first 30 %
-    x_scale = detector_class(model).Config().x_scale  # the loss is in x_scale units: clip at the same norm in metres
+    # the other displacement scale (1 m or the default 5 m); the loss is in x_scale units, so the clipping
+    # norm scales with it
+    default = detector_class(model).Config().x_scale
+    scale = detector_class(model).recipe_configs.get("fast", {}).get("x_scale", default)
+    other = default if scale != default else 1.0
     rows = [
         ("fast recipe", {}),
         (f"fast recipe, {longer} epochs", {"epochs": longer}),
@@ -119,8 +124,8 @@ def spread_rows(model: str) -> list[tuple[str, dict[str, Any]]]:
         (f"fast recipe, gradient clipping at {fast['grad_clip'] / 2:g}", {"grad_clip": fast["grad_clip"] / 2}),
         (f"fast recipe, one-cycle shape (warm-up {one_cycle} epochs)", {"warmup_epochs": one_cycle}),
         (
-            f"fast recipe, displacements in metres (x_scale 1), clipping at {fast['grad_clip'] * x_scale:g}",
-            {"model_config": {"x_scale": 1.0}, "grad_clip": fast["grad_clip"] * x_scale},
+            f"fast recipe, displacements in units of {other:g} m, clipping at {fast['grad_clip'] * scale / other:g}",
+            {"model_config": {"x_scale": other}, "grad_clip": fast["grad_clip"] * scale / other},
         ),
     ]
     return [(name, {**fast, **change, "recipe": "fast"}) for name, change in rows]

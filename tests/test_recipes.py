@@ -12,7 +12,7 @@ import torch
 from saber_sim.cli import main
 from saber_sim.data.io import read_meta
 from saber_sim.features import window_starts
-from saber_sim.models import detector_class, load_checkpoint
+from saber_sim.models import detector_class, load_checkpoint, load_detector
 from saber_sim.models.base import save_checkpoint
 from saber_sim.models.torch_base import TrainConfig
 from saber_sim.training import CHECKPOINT, load_splits, make_detector
@@ -52,6 +52,10 @@ def test_saber_models_and_rae_recon_have_both_recipes_and_fast_is_the_default():
         assert cls.default_train_config().recipe == "fast"
         paper = cls.default_train_config(recipe="paper")
         assert (paper.recipe, paper.lr, paper.optimizer, paper.cosine) == ("paper", 5e-5, "adam", False)
+        assert cls(train={"recipe": "paper"}).config.x_scale == 5.0
+    vae = detector_class("saber-vae")  # its fast recipe scales displacements in metres, and the clipping alike
+    assert (vae().config.x_scale, vae().train_config.grad_clip) == (1.0, 5.0)
+    assert (detector_class("saber-ae")().config.x_scale, detector_class("saber-ae")().train_config.grad_clip) == (5, 1)
     rae = detector_class("rae-recon")
     assert rae.default_train_config().recipe == "fast" and rae.default_train_config().epochs == 40
     paper = rae.default_train_config(recipe="paper")
@@ -80,7 +84,7 @@ def test_a_new_run_records_its_recipe(tiny_dataset, tmp_path, capsys):
         code, err = _train(
             capsys,
             "--model",
-            "saber-ae",
+            "saber-vae",
             "--data",
             str(tiny_dataset),
             "--out",
@@ -91,7 +95,10 @@ def test_a_new_run_records_its_recipe(tiny_dataset, tmp_path, capsys):
             recipe,
         )
         assert code == 0, err
-        assert load_checkpoint(run / CHECKPOINT)["config"]["train"]["recipe"] == recipe
+        config = load_checkpoint(run / CHECKPOINT)["config"]
+        scale = {"fast": 1.0, "paper": 5.0}[recipe]  # the fast recipe's input scaling travels with the run
+        assert config["train"]["recipe"] == recipe and config["model"]["x_scale"] == scale
+        assert load_detector(run).config.x_scale == scale
 
 
 @pytest.mark.parametrize("name", ["saber-vae", "saber-ae"])
@@ -100,7 +107,7 @@ def test_fast_recipe_lowers_the_validation_loss_faster_than_the_paper_recipe(nam
     for recipe in ("paper", "fast"):
         det = make_detector(name, recipe=recipe, epochs=3, progress=False)
         det.fit(splits["train"], splits["val"])
-        best[recipe] = min(v for _, v in det.history)
+        best[recipe] = det.config.x_scale * min(v for _, v in det.history)  # in metres: recipes may scale alike
     assert best["fast"] < best["paper"]
 
 

@@ -354,7 +354,8 @@ FAST_RECIPE = {
 
 class SaberDetector(TorchDetector):
     """Shared training loss and score of the SABeR family; subclasses only pick a config and the paper's
-    training settings (their "paper" recipe); every member trains with :data:`FAST_RECIPE` by default."""
+    training settings (their "paper" recipe); every member trains with :data:`FAST_RECIPE` by default
+    (SABeR-VAE with its input scaling, see :class:`SaberVAE`)."""
 
     Config = SaberConfig
     extra_recipes = {"fast": FAST_RECIPE}
@@ -507,6 +508,10 @@ class SaberVAE(SaberDetector):
     name = "saber-vae"
     Config = SaberVAEConfig
     train_defaults = {"lr": 5e-5, "batch_size": 32}
+    #: SABeR-VAE's fast recipe also scales displacements in metres (``x_scale`` 1 instead of 5 m), with the
+    #: clipping norm scaled alike (the loss is in x_scale units): measured for SABeR-VAE in ``benchmarks/recipe.py``
+    extra_recipes = {"fast": {**FAST_RECIPE, "grad_clip": 5.0}}
+    recipe_configs = {"fast": {"x_scale": 1.0}}
 
 
 class SaberAE(SaberDetector):

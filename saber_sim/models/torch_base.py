@@ -38,7 +38,9 @@ warm-up (``warmup_epochs``) and a cosine decay (``cosine``); optional gradient c
 (``grad_clip``) and denormal flushing (``flush_denormal``: trained weights produce denormal floats,
 which slow CPU arithmetic several-fold). A model's named recipes (:meth:`TorchDetector.recipes`:
 "paper", the published settings in ``train_defaults``, and any ``extra_recipes``) are sets of
-TrainConfig overrides; ``TrainConfig.recipe`` records which one a run started from.
+TrainConfig overrides, and a recipe may also set Config fields (``recipe_configs``: the input
+scaling, say) of a detector built without a config; ``TrainConfig.recipe`` records which one a
+run started from, and the checkpoint's config what it set.
 """
 
 from __future__ import annotations
@@ -301,16 +303,21 @@ class TorchDetector(Detector):
     #: further named recipes, each a full set of TrainConfig overrides (like ``train_defaults``)
     extra_recipes: ClassVar[dict[str, dict[str, Any]]] = {}
     default_recipe: ClassVar[str] = "paper"  #: the recipe a new detector trains with unless told otherwise
+    #: Config overrides that a named recipe brings besides its TrainConfig (its input scaling, say)
+    recipe_configs: ClassVar[dict[str, dict[str, Any]]] = {}
 
     def __init__(self, config: ModelConfig | None = None, train: TrainConfig | dict[str, Any] | None = None) -> None:
-        """``train``: a full TrainConfig, or a dict of overrides on :meth:`default_train_config`."""
-        self.config = self.Config() if config is None else config
+        """``train``: a full TrainConfig, or a dict of overrides on :meth:`default_train_config`; without a
+        ``config``, the Config defaults with the recipe's :attr:`recipe_configs` overrides."""
+        self.train_config = train if isinstance(train, TrainConfig) else self.default_train_config(**(train or {}))
+        if config is None:
+            config = self.Config(**self.recipe_configs.get(self.train_config.recipe, {}))
+        self.config = config
         if not isinstance(self.config, self.Config):
             raise TypeError(f"{type(self).__name__} needs a {self.Config.__name__}, got {type(self.config).__name__}")
         window, radius = self.config.window, self.config.radius
         if not (_integer(window) and window >= 2 and _finite(radius) and radius > 0):
             raise UserError(f"window must be an integer >= 2 [steps], radius a number > 0 [m]; got {window}, {radius}")
-        self.train_config = train if isinstance(train, TrainConfig) else self.default_train_config(**(train or {}))
         super().__init__(
             window=self.config.window, radius=self.config.radius, batch_size=self.train_config.eval_batch_size
         )
