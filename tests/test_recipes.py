@@ -103,12 +103,13 @@ def test_a_new_run_records_its_recipe(tiny_dataset, tmp_path, capsys):
 
 @pytest.mark.parametrize("name", ["saber-vae", "saber-ae"])
 def test_fast_recipe_lowers_the_validation_loss_faster_than_the_paper_recipe(name, splits):
-    best = {}
+    drop = {}  # the share of the untrained validation loss removed: a recipe may scale the loss's units
     for recipe in ("paper", "fast"):
         det = make_detector(name, recipe=recipe, epochs=3, progress=False)
+        untrained = det.validation_loss(splits["val"])
         det.fit(splits["train"], splits["val"])
-        best[recipe] = det.config.x_scale * min(v for _, v in det.history)  # in metres: recipes may scale alike
-    assert best["fast"] < best["paper"]
+        drop[recipe] = 1 - min(v for _, v in det.history) / untrained
+    assert drop["fast"] > 2 * drop["paper"] > 0
 
 
 def test_precomputed_windows_train_exactly_like_windows_gathered_per_batch(splits):
