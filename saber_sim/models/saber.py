@@ -31,7 +31,6 @@ from __future__ import annotations
 import math
 import warnings
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 import torch
@@ -40,11 +39,9 @@ from torch import Tensor, nn
 
 from saber_sim.features import FrameTensors, WindowBatch
 from saber_sim.models.torch_base import (
-    EpochCallback,
     ModelConfig,
     TorchDetector,
     WindowTensors,
-    flushed_denormals,
     l2,
     masked_mean,
     to_tensors,
@@ -406,26 +403,16 @@ class SaberDetector(TorchDetector):
         means = self._window_means(frames, terms)
         return scale * means["model"], scale * means["zero"]
 
-    def _fit(
-        self,
-        train: FrameTensors,
-        val: FrameTensors | None,
-        on_epoch_end: EpochCallback | None = None,
-        resume: dict[str, Any] | None = None,
-    ) -> None:
-        """:meth:`TorchDetector._fit`, then a warning if the validation split shows the reconstruction untrained."""
-        super()._fit(train, val, on_epoch_end, resume)
-        if val is None:
-            return
-        with flushed_denormals(self.train_config.flush_denormal):
-            model, zero = self.reconstruction_errors(val)
+    def check_fit(self, val: FrameTensors) -> None:
+        """Warns when the validation split shows the reconstruction untrained."""
+        model, zero = self.reconstruction_errors(val)
         if model >= zero:
             warnings.warn(
                 f"{self.name} seed {self.train_config.seed}: the reconstruction did not train (validation error "
                 f"{model:.2f} m, an all-zero output's {zero:.2f} m): the run predicts without the paper's "
                 "reconstruction; after a full budget, train another seed",
                 RuntimeWarning,
-                stacklevel=3,
+                stacklevel=4,
             )
 
     def errors(self, module: SaberNet, x: WindowTensors) -> Tensor:

@@ -403,6 +403,13 @@ class TorchDetector(Detector):
                 finally:
                     self._sources = []
         self.module.load_state_dict(prog.best_state)
+        if val is not None:
+            with flushed_denormals(cfg.flush_denormal):
+                self.check_fit(val)
+
+    def check_fit(self, val: FrameTensors) -> None:
+        """Runs after a fit with a validation split, on the kept weights: a subclass warns here about what
+        the validation loss alone does not show (default: nothing)."""
 
     def _run_epochs(
         self,
