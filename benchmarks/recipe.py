@@ -27,12 +27,12 @@
    instead of the last epoch's; half the clipping norm; a one-cycle shape, the warm-up stretched
    to 30 % of the epochs; the other displacement scale, metres or units of 5 m, the clipping norm
    scaled alike; ``--rows`` picks rows by index), each seed trained from scratch, ``--workers``
-   trainings at once: per run, the last validation loss and its
-   prediction and reconstruction terms (mean errors on the normal validation split), the alarm
-   threshold (the 95th percentile of the normal validation frames' scores), the test split's AUROC,
-   AUPR-Abnormal and wrong-way AUROC; per recipe, their mean ± std and worst seed; and, within each
-   recipe and over all runs, the rank correlation of each validation figure with the test AUROC
-   (whether the validation split could tell a weak seed).
+   trainings at once: per run, the last validation loss and its prediction and reconstruction
+   terms (mean errors on the normal validation split), the alarm threshold (the 95th percentile
+   of the normal validation frames' scores), the test split's AUROC, AUPR-Abnormal and wrong-way
+   AUROC; per recipe, their mean ± std and worst seed; and, within each recipe and over all runs,
+   the rank correlation of each validation figure with the test AUROC (whether the validation
+   split could tell a weak seed).
 
 Model selection is the normal validation split's loss throughout; the test metrics are printed,
 never used to choose an epoch or a row.
