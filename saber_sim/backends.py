@@ -151,7 +151,11 @@ class _ProcessPool(_Pool):
         self.restarts = 0
 
     def submit(self, i: int) -> None:
-        self.futures[i] = self.executor.submit(self.fn, *self.args[i])
+        try:
+            self.futures[i] = self.executor.submit(self.fn, *self.args[i])
+        except BrokenProcessPool as err:  # a worker died since the last wait: finished() restarts the pool
+            self.futures[i] = Future()
+            self.futures[i].set_exception(err)
 
     def finished(self, running: set[int]) -> list[tuple[int, Any]]:
         wait([self.futures[i] for i in running], return_when=FIRST_COMPLETED)
