@@ -53,9 +53,10 @@ def test_saber_models_and_rae_recon_have_both_recipes_and_fast_is_the_default():
         paper = cls.default_train_config(recipe="paper")
         assert (paper.recipe, paper.lr, paper.optimizer, paper.cosine) == ("paper", 5e-5, "adam", False)
         assert cls(train={"recipe": "paper"}).config.x_scale == 5.0
-    vae = detector_class("saber-vae")  # its fast recipe scales displacements in metres, and the clipping alike
-    assert (vae().config.x_scale, vae().train_config.grad_clip) == (1.0, 5.0)
-    assert (detector_class("saber-ae")().config.x_scale, detector_class("saber-ae")().train_config.grad_clip) == (5, 1)
+        # the fast recipe scales displacements in metres, and the clipping alike; the ablations keep 5 m
+        assert (cls().config.x_scale, cls().train_config.grad_clip) == (1.0, 5.0)
+    ablation = detector_class("att-lstm-vae")()
+    assert (ablation.config.x_scale, ablation.train_config.grad_clip) == (5.0, 1.0)
     rae = detector_class("rae-recon")
     assert rae.default_train_config().recipe == "fast" and rae.default_train_config().epochs == 40
     paper = rae.default_train_config(recipe="paper")
