@@ -1,8 +1,12 @@
-"""Training recipe levers for SABeR-VAE / SABeR-AE on ``maad``, each measured beside the paper recipe in one run.
+"""Training recipe levers for the SABeR family on ``maad``, each measured beside the paper recipe in one run.
 
     python benchmarks/recipe.py [--data data/maad] [--model saber-vae] [--seeds 0] [--parts speed,contention,optim]
                                 [--warm-start pretrained/saber-vae-seed0] [--speed-epochs 3] [--compile]
     python benchmarks/recipe.py --parts spread --seeds 0,1,2,3,4 [--rows 0,3] [--workers 2]
+
+``--model``: SABeR-VAE (default), SABeR-AE or one of their ablations (``att-lstm-vae``, ``vv-rae``,
+``rae-pred``); the speed and contention parts start from trained weights (``--warm-start``, by default
+a shipped run, which only the first two have).
 
 1. ``speed``: implementation levers, which leave the optimisation as it is. From trained weights
    (``--warm-start``: denormals appear only once the weights have trained), ``--speed-epochs``
@@ -66,6 +70,7 @@ from saber_sim.scoring import score_frames
 from saber_sim.training import load_splits, make_detector
 
 PARTS = ("speed", "contention", "optim", "spread")
+SABER_FAMILY = ("saber-vae", "saber-ae", "att-lstm-vae", "vv-rae", "rae-pred")
 #: (row, TrainConfig overrides on the paper recipe) of the speed part; "threads" and "compile" are extra keys
 SPEED_ROWS: list[tuple[str, dict[str, Any]]] = [
     ("paper recipe as published (gather per batch, denormals kept, the paper's batch, 1 thread)", {}),
@@ -344,7 +349,7 @@ def test_quality(det, data: str, test) -> dict[str, float]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", default="data/maad")
-    ap.add_argument("--model", default="saber-vae", choices=("saber-vae", "saber-ae"))
+    ap.add_argument("--model", default="saber-vae", choices=SABER_FAMILY)
     ap.add_argument("--seeds", type=lambda s: [int(x) for x in s.split(",")], default=[0], help="comma-separated")
     ap.add_argument(
         "--parts", default="speed,contention,optim", help="comma-separated: speed, contention, optim, spread"
