@@ -46,18 +46,18 @@ def interrupted_run(tiny_dataset, splits, tmp_path, interrupted_fit) -> Path:
 
 
 def test_saber_models_and_rae_recon_have_both_recipes_and_fast_is_the_default():
-    for name in ("saber-vae", "saber-ae"):
+    for name in ("saber-vae", "saber-ae", "att-lstm-vae", "vv-rae", "rae-pred"):
         cls = detector_class(name)
         assert list(cls.recipes()) == ["paper", "fast"]
         assert cls.default_train_config().recipe == "fast"
         paper = cls.default_train_config(recipe="paper")
-        assert (paper.recipe, paper.lr, paper.optimizer, paper.cosine) == ("paper", 5e-5, "adam", False)
+        assert (paper.recipe, paper.optimizer, paper.cosine, paper.grad_clip) == ("paper", "adam", False, None)
         assert cls(train={"recipe": "paper"}).config.x_scale == 5.0
-        # the fast recipe scales displacements in metres, and the clipping alike; the ablations keep 5 m
+        # the fast recipe scales displacements in metres, and the clipping alike
         assert (cls().config.x_scale, cls().train_config.grad_clip) == (1.0, 5.0)
-    ablation = detector_class("att-lstm-vae")()
-    assert (ablation.config.x_scale, ablation.train_config.grad_clip) == (5.0, 1.0)
+    assert detector_class("saber-vae").default_train_config(recipe="paper").lr == 5e-5
     rae = detector_class("rae-recon")
+    assert (rae().config.x_scale, rae().train_config.grad_clip) == (5.0, 1.0)
     assert rae.default_train_config().recipe == "fast" and rae.default_train_config().epochs == 40
     paper = rae.default_train_config(recipe="paper")
     assert (paper.lr, paper.batch_size, paper.epochs, paper.patience) == (1e-3, 128, 500, 50)

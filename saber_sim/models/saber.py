@@ -342,20 +342,16 @@ FAST_RECIPE = {
 }
 
 
-#: SABeR-VAE's and SABeR-AE's fast recipe: :data:`FAST_RECIPE` with displacements in metres (``x_scale`` 1
-#: instead of 5 m) and the clipping norm scaled alike (the loss is in x_scale units), measured for each of the
-#: two in ``benchmarks/recipe.py``; the ablations keep units of 5 m
-METRES_RECIPES = {"fast": {**FAST_RECIPE, "grad_clip": 5.0}}
-METRES_CONFIGS = {"fast": {"x_scale": 1.0}}
-
-
 class SaberDetector(TorchDetector):
     """Shared training loss and score of the SABeR family; subclasses only pick a config and the paper's
-    training settings (their "paper" recipe); every member trains with :data:`FAST_RECIPE` by default
-    (SABeR-VAE and SABeR-AE in metres, :data:`METRES_RECIPES`)."""
+    training settings (their "paper" recipe); every member trains with the fast recipe by default."""
 
     Config = SaberConfig
-    extra_recipes = {"fast": FAST_RECIPE}
+    #: the family's fast recipe: :data:`FAST_RECIPE` with displacements in metres (``x_scale`` 1 instead of the
+    #: paper's 5 m) and the clipping norm scaled alike (the loss is in x_scale units), measured for every member
+    #: in ``benchmarks/recipe.py``
+    extra_recipes = {"fast": {**FAST_RECIPE, "grad_clip": 5.0}}
+    recipe_configs = {"fast": {"x_scale": 1.0}}
     default_recipe = "fast"
 
     def build(self) -> SaberNet:
@@ -495,16 +491,12 @@ class SaberVAE(SaberDetector):
     name = "saber-vae"
     Config = SaberVAEConfig
     train_defaults = {"lr": 5e-5, "batch_size": 32}
-    extra_recipes = METRES_RECIPES
-    recipe_configs = METRES_CONFIGS
 
 
 class SaberAE(SaberDetector):
     name = "saber-ae"
     Config = SaberAEConfig
     train_defaults = {"lr": 5e-5, "batch_size": 64}
-    extra_recipes = METRES_RECIPES
-    recipe_configs = METRES_CONFIGS
 
 
 class AttLSTMVAE(SaberDetector):
