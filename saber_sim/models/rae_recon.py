@@ -22,7 +22,8 @@ class RAEReconConfig(ModelConfig):
 
     Training: a mean squared error loss on the scaled displacements. The "paper" recipe
     (``RAERecon.train_defaults``) is MAAD's seq2seq config, Adam lr 1e-3 and 128 windows per step;
-    the default, "fast", is the SABeR family's (:data:`saber_sim.models.saber.FAST_RECIPE`).
+    the default, "fast", is :data:`saber_sim.models.saber.FAST_RECIPE`, in units of 5 m (the SABeR family
+    trains it in metres).
     """
 
     hidden_size: int = 64
