@@ -65,12 +65,13 @@ from saber_sim.cli import run_reporting_errors
 from saber_sim.data.io import read_dataset
 from saber_sim.errors import UserError
 from saber_sim.metrics import frame_table, run_metrics
-from saber_sim.models import detector_class, load_checkpoint
+from saber_sim.models import available, detector_class, load_checkpoint
+from saber_sim.models.saber import SaberDetector
 from saber_sim.scoring import score_frames
 from saber_sim.training import load_splits, make_detector
 
 PARTS = ("speed", "contention", "optim", "spread")
-SABER_FAMILY = ("saber-vae", "saber-ae", "att-lstm-vae", "vv-rae", "rae-pred")
+SABER_FAMILY = tuple(name for name in available() if issubclass(detector_class(name), SaberDetector))
 #: (row, TrainConfig overrides on the paper recipe) of the speed part; "threads" and "compile" are extra keys
 SPEED_ROWS: list[tuple[str, dict[str, Any]]] = [
     ("paper recipe as published (gather per batch, denormals kept, the paper's batch, 1 thread)", {}),
