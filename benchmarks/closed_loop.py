@@ -186,6 +186,7 @@ def main() -> None:
     ap.add_argument("--cache", help="drive cache folder (reused by later runs of the same settings)")
     ap.add_argument("--out", default="out/closed_loop_benchmark")
     ap.add_argument("--rules-only", action="store_true", help="part 2 only")
+    ap.add_argument("--no-rules", action="store_true", help="part 1 only")
     ap.add_argument("--rules-calibration-hours", type=float, default=3.0, help="part 2: [h] of calibration")
     ap.add_argument("--rules-episodes", type=int, default=10, help="part 2: anomaly episodes per class")
     args = ap.parse_args()
@@ -225,7 +226,8 @@ def main() -> None:
             s = rep["summary"][rep["egos"][0]]["0.0"]
             print(f"- {rep['model']}: {_pct(s['avoided_share'])} [{_interval(s['ci95'])}]")
         print(f"\noutputs in {out}")
-    compare_rules(Setup(preset, tuple(detectors)), args)
+    if not args.no_rules:
+        compare_rules(Setup(preset, tuple(detectors)), args)
 
 
 if __name__ == "__main__":

@@ -98,6 +98,7 @@ def main() -> None:
         episodes_per_class=args.episodes,
         calibration_hours=args.calibration_hours,
         normal_hours=args.normal_hours,
+        rates=[rule.false_alarms_per_hour],
         alarms=[rule],
         egos=egos,
         workers=args.workers,
