@@ -11,8 +11,8 @@ the closed loop beside the rule-based reactive ego, on the same episodes (``--se
 closed loop 0, its own streams), warned by the same detector's alarms at the rule's budget.
 Printed per ego: collisions unwarned / warned / oracle, mean speed (progress) and the shares of
 drives below 1 s and 1.5 s TTC; the target (the policy with the alarm channel collides less
-than the one without at equal progress) is reported, not asserted. Training wall time per
-policy is printed; one torch thread per process.
+than the one without at equal progress) is reported, not asserted. The policies train
+``--workers`` at a time, one torch thread each; the training wall time per policy is printed.
 """
 
 from __future__ import annotations
@@ -32,13 +32,19 @@ from saber_sim.online.closed_loop import closed_loop_compare
 from saber_sim.online.closed_loop.report import closed_loop_markdown, write_outputs
 from saber_sim.online.rl import TASK_ID, LearnedEgo, alarmed_task, score_scale
 from saber_sim.runs import detector_and_preset
+from saber_sim.util.backends import Backend, run_tasks
 from saber_sim.util.errors import UserError
 
 
-def train(env, seed: int, steps: int, path: Path):
-    """A DQN policy trained for ``steps`` steps of ``env``, saved to ``path``; returns it and its wall time [s]."""
+def train(checkpoint: str, alarm: str, channel: bool, seed: int, steps: int, path: Path) -> float:
+    """Train a DQN policy for ``steps`` steps of the task (with the alarm channel or blind), save it to ``path``;
+    returns its wall time [s]. Runs in a worker process: one torch thread."""
+    import gymnasium as gym
     from stable_baselines3 import DQN
 
+    torch.set_num_threads(1)
+    detector, preset = detector_and_preset(checkpoint)
+    env = alarmed_task(detector, AlarmRule.load(alarm), preset=preset) if channel else gym.make(TASK_ID, preset=preset)
     model = DQN(
         "MlpPolicy",
         env,
@@ -57,7 +63,7 @@ def train(env, seed: int, steps: int, path: Path):
     start = time.perf_counter()
     model.learn(total_timesteps=steps)
     model.save(path)
-    return model, time.perf_counter() - start
+    return time.perf_counter() - start
 
 
 def main() -> None:
@@ -80,17 +86,16 @@ def main() -> None:
     rule.check_for(detector, preset.id)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    import gymnasium as gym
+    from stable_baselines3 import DQN
 
+    plan = [(seed, channel) for seed in args.seeds for channel in (True, False)]
+    names = [f"dqn_{'alarm' if channel else 'blind'}_seed{seed}" for seed, channel in plan]
+    tasks = [(args.checkpoint, args.alarm, c, s, args.steps, out / f"{n}.zip") for (s, c), n in zip(plan, names)]
     egos = [ReactiveEgo()]
-    for seed in args.seeds:
-        for channel in (True, False):
-            env = alarmed_task(detector, rule, preset=preset) if channel else gym.make(TASK_ID, preset=preset)
-            name = f"dqn_{'alarm' if channel else 'blind'}_seed{seed}"
-            path = out / f"{name}.zip"
-            model, wall = train(env, seed, args.steps, path)
-            print(f"{name}: {args.steps} steps in {wall / 60:.1f} min", flush=True)
-            egos.append(LearnedEgo(model, name, channel, score_scale(rule), source=path))
+    for (_, channel), name, wall in zip(plan, names, run_tasks(train, tasks, Backend(workers=args.workers))):
+        print(f"{name}: {args.steps} steps in {wall / 60:.1f} min", flush=True)
+        path = out / f"{name}.zip"
+        egos.append(LearnedEgo(DQN.load(path), name, channel, score_scale(rule), source=path))
     report = closed_loop_compare(
         [detector],
         preset,
