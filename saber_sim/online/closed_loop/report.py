@@ -25,6 +25,7 @@ DANGER_COLLISIONS = 0.25  #: a class is dangerous when the unwarned ego collides
 DANGER_TTC = (1.0, 0.5)  #: or its min TTC is below 1 s [s] in at least half the drives
 SUMMARY_BUDGETS = (0.3, 10.0)  #: [1/h] the budgets whose avoided shares the summary figure averages
 BOOTSTRAP = 1000  #: resamples of the anomaly episodes for the summary figure's 95 % interval
+LINE_STYLES = ("-", "--", ":", "-.")  #: the safety curve's line per alarm delay, in order
 OUTPUTS = ("closed_loop.json", "closed_loop.md", "alarm.json", "operating_curve.png", "safety_curve.png")
 
 
@@ -338,20 +339,17 @@ def plot_safety_curve(reports: Sequence[dict], path: str | os.PathLike) -> Path:
     fig = new_figure(6.4, 5.2)
     ax_c, ax_a = fig.subplots(2, 1, sharex=True)
     fig.subplots_adjust(left=0.12, right=0.97, top=0.97, bottom=0.1)
-    for rep in reports:
+    lines = [(rep, name) for rep in reports for name in rep["egos"]]
+    for colour, (rep, name) in enumerate(lines):  # a colour per model and ego, a line style per delay
         pts = [p for p in rep["operating_curve"] if p["detected"] is not None]
-        for name in rep["egos"]:
-            for delay in rep["alarm_delays_s"]:
-                late = [p for p in pts if str(delay) in p["safety"][name]]
-                x = [p["false_alarms_per_hour"] for p in late]
-                runs = [p["safety"][name][str(delay)] for p in late]
-                label = f"{rep['model']}, {name}" + (f", {delay:g} s late" if delay else "")
-                ax_c.plot(x, [100 * s["collision_rate"] for s in runs], marker="o", label=label)
-                ax_a.plot(
-                    x,
-                    [100 * s["avoided_share"] if s["avoided_share"] is not None else np.nan for s in runs],
-                    marker="o",
-                )
+        for i, delay in enumerate(rep["alarm_delays_s"]):
+            late = [p for p in pts if str(delay) in p["safety"][name]]
+            x = [p["false_alarms_per_hour"] for p in late]
+            runs = [p["safety"][name][str(delay)] for p in late]
+            label = f"{rep['model']}, {name}" + (f", {delay:g} s late" if delay else "")
+            look = {"marker": "o", "linestyle": LINE_STYLES[i % len(LINE_STYLES)], "color": f"C{colour % 10}"}
+            ax_c.plot(x, [100 * s["collision_rate"] for s in runs], label=label, **look)
+            ax_a.plot(x, [100 * s["avoided_share"] if s["avoided_share"] is not None else np.nan for s in runs], **look)
     ax_c.set_xscale("log")
     ax_c.set_ylabel("collisions of the warned ego [%]")
     ax_c.legend(fontsize=7)
