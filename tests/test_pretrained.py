@@ -106,3 +106,37 @@ def test_the_online_wrapper_scores_with_a_shipped_run_folder():
     scores = [env.step(1)[4]["anomaly_score"] for _ in range(WINDOW + 2)]
     assert scores[-1] > 0.0 and all(math.isfinite(s) for s in scores)
     env.close()
+
+
+ALARMS = sorted(PRETRAINED.glob("*/alarm.json"))
+
+
+def test_the_closed_loops_rules_ship_beside_their_runs():
+    assert [p.parent.name for p in ALARMS] == ["saber-ae-seed0", "saber-vae-seed0"]
+
+
+@pytest.mark.parametrize("path", ALARMS, ids=lambda p: p.parent.name)
+def test_a_shipped_alarm_rule_fits_its_run_and_raises_alarms_in_the_wrapper(path):
+    import gymnasium as gym
+
+    import envs  # noqa: F401  (registers saber/DividedHighway-v0)
+    from saber_sim.features import REGIMES
+    from saber_sim.online import AnomalyScoreWrapper
+    from saber_sim.online.alarms import AlarmRule
+    from saber_sim.runs import detector_and_preset
+
+    rule = AlarmRule.load(path)
+    detector, preset = detector_and_preset(path.parent)
+    rule.check_for(detector, preset.id)  # raises for any other run or preset
+    assert rule.false_alarms_per_hour == 1.0 and rule.calibration["hours"] >= 10.0
+    assert set(rule.references) == set(REGIMES)
+    env = AnomalyScoreWrapper(
+        gym.make("saber/DividedHighway-v0", config={"ego": "agent", "background_vehicles": 4}),
+        detector,
+        alarm=rule,
+        score_ego=False,
+    )
+    env.reset(seed=0)
+    infos = [env.step(1)[4] for _ in range(WINDOW + 2)]
+    assert all(set(i["anomaly_alarm_vehicles"]) <= set(i["vehicle_scores"]) for i in infos)
+    env.close()
