@@ -7,16 +7,16 @@
 
 Part 1 (``--seed``, default 0): every trained run and CVM on the same closed-loop episodes
 (:func:`saber_sim.online.closed_loop.closed_loop_compare`), the reactive ego's alarms given
-``--delays`` seconds late: each model's operating and safety curves, the egos per class, and
-the summary figure (mean avoided share over 0.3-10 false alarms per hour, 95 % bootstrap
-interval) by which the models are ranked. Checks and targets, reported, not asserted: the
-unwarned ego endangered (>= 25 % collisions or >= 50 % of drives below 1 s TTC) in >= 8
-classes, and in >= 6 of them the oracle's collisions at most a third of the unwarned ones; the
-delayed alarms come out lower (0 s > 1 s > 2 s) beyond the intervals; at 1 false alarm per hour
->= 70 % of anomaly episodes detected with a mean delay <= 2 s, at 10 per hour >= 85 % and
-<= 1.5 s with every class >= 50 %. Writes ``OUT/`` (closed_loop.json of every model, .md, alarm
-rules, plots). The wall time of the shared drives and of each model's own part is printed (a
-second run with the same ``--cache`` shows the cost of scoring recorded drives).
+``--delays`` seconds late: each model's operating and safety curves, the egos per class, and the
+summary figure (mean avoided share over 0.3-10 false alarms per hour, 95 % bootstrap interval) by
+which the models are ranked, with how many times the episodes would tell each pair apart. Checks and
+targets, reported, not asserted: the unwarned ego endangered (>= 25 % collisions or >= 50 % of
+drives below 1 s TTC) in >= 8 classes, and in >= 6 of them the oracle's collisions at most a third
+of the unwarned ones; the delayed alarms come out lower (0 s > 1 s > 2 s) beyond the intervals; at 1
+false alarm per hour >= 70 % of anomaly episodes detected with a mean delay <= 2 s, at 10 per hour
+>= 85 % and <= 1.5 s with every class >= 50 %. Writes ``OUT/`` (closed_loop.json of every model,
+.md, alarm rules, plots) and prints the run's wall time; the progress bars time each set of drives
+(a second run with the same ``--cache`` drives none of the shared ones).
 
 Part 2 (``--seed + 1``, a development stream apart from part 1's episodes): the alarm rule's
 choice, measured. On the same unwarned drives, at each budget, the per-vehicle CUSUM with its
@@ -165,6 +165,22 @@ def delay_check(rep: dict) -> tuple[str, bool]:
     return shown, ok and len(points) > 1
 
 
+def episodes_to_separate(a: dict, b: dict) -> float | None:
+    """How many times the episodes would tell two summary figures apart: 1 where their 95 % intervals do not
+    overlap, else the factor that shrinks the intervals (as 1 / sqrt(episodes)) until their summed half-widths
+    fit in the difference; None where either is missing or they are equal."""
+    if a["ci95"] is None or b["ci95"] is None or a["avoided_share"] is None or b["avoided_share"] is None:
+        return None
+    lower, upper = sorted((a, b), key=lambda s: s["avoided_share"])
+    if upper["ci95"][0] > lower["ci95"][1]:
+        return 1.0
+    gap = upper["avoided_share"] - lower["avoided_share"]
+    if gap <= 0:
+        return None
+    half_widths = sum((s["ci95"][1] - s["ci95"][0]) / 2 for s in (a, b))
+    return (half_widths / gap) ** 2
+
+
 def _pct(x) -> str:
     return "n/a" if x is None else f"{100 * x:.0f} %"
 
@@ -225,6 +241,12 @@ def main() -> None:
         for rep in ranked:
             s = rep["summary"][rep["egos"][0]]["0.0"]
             print(f"- {rep['model']}: {_pct(s['avoided_share'])} [{_interval(s['ci95'])}]")
+        print("\nEpisodes needed to tell each pair apart (x this run's; 1: told apart now):\n")
+        for i, first in enumerate(ranked):
+            for second in ranked[i + 1 :]:
+                factor = episodes_to_separate(*(r["summary"][r["egos"][0]]["0.0"] for r in (first, second)))
+                shown = "n/a" if factor is None else f"{factor:.1f}x"
+                print(f"- {first['model']} / {second['model']}: {shown}")
         print(f"\noutputs in {out}")
     if not args.no_rules:
         compare_rules(Setup(preset, tuple(detectors)), args)

@@ -56,3 +56,14 @@ def test_the_reconstruction_split_by_neighbours_adds_up_to_the_runs_reconstructi
     assert e["reconstruction"].mean() == pytest.approx(model, rel=1e-5)
     assert e["zero"].mean() == pytest.approx(zero, rel=1e-5)
     assert set(np.unique(e["others"])) <= set(range(val.n_slots)) and len(np.unique(e["others"])) > 1
+
+
+def test_the_episodes_needed_to_tell_two_summary_figures_apart(monkeypatch):
+    module = _load(next(p for p in BENCHMARKS if p.stem == "closed_loop"), monkeypatch)
+    fig = lambda share, low, high: {"avoided_share": share, "ci95": [low, high]}  # noqa: E731
+    assert module.episodes_to_separate(fig(0.7, 0.6, 0.8), fig(0.3, 0.2, 0.4)) == 1.0  # intervals apart
+    # half-widths 0.2 + 0.2 over a gap of 0.2: the intervals must halve, which takes 4x the episodes
+    assert module.episodes_to_separate(fig(0.5, 0.3, 0.7), fig(0.3, 0.1, 0.5)) == pytest.approx(4.0)
+    assert module.episodes_to_separate(fig(0.3, 0.1, 0.5), fig(0.5, 0.3, 0.7)) == pytest.approx(4.0)
+    assert module.episodes_to_separate(fig(0.4, 0.2, 0.6), fig(0.4, 0.3, 0.5)) is None  # equal figures
+    assert module.episodes_to_separate(fig(0.4, 0.2, 0.6), {"avoided_share": None, "ci95": None}) is None
