@@ -35,18 +35,22 @@ def small_preset():
     )
 
 
+#: CLI flags that size a closed-loop run to seconds: a loose budget calibrated on a minute of driving
+CLOSED_LOOP_SIZES = (
+    "--false-alarms-per-hour",
+    "600",
+    "--calibration-hours",
+    "0.01",
+    "--normal-hours",
+    "0.005",
+    "--one-reference",
+)
+
+
 @pytest.fixture(scope="session")
 def closed_loop_sizes() -> list[str]:
-    """CLI flags that size a closed-loop run to seconds: a loose budget calibrated on a minute of driving."""
-    return [
-        "--false-alarms-per-hour",
-        "600",
-        "--calibration-hours",
-        "0.01",
-        "--normal-hours",
-        "0.005",
-        "--one-reference",
-    ]
+    """:data:`CLOSED_LOOP_SIZES` as a list."""
+    return list(CLOSED_LOOP_SIZES)
 
 
 @pytest.fixture(scope="session")

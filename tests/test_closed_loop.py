@@ -9,6 +9,7 @@ import shutil
 
 import numpy as np
 import pytest
+from conftest import CLOSED_LOOP_SIZES
 from highway_env.vehicle.kinematics import Vehicle
 
 from envs.divided_highway import DividedHighwayEnv
@@ -492,15 +493,9 @@ def _cli(*extra: str) -> list[str]:
         "wrong_way",
         "--background-vehicles",
         "1",
-        "--false-alarms-per-hour",
-        "600",
-        "--calibration-hours",
-        "0.01",
-        "--normal-hours",
-        "0.005",
+        *CLOSED_LOOP_SIZES,
         "--rates",
         "600",
-        "--one-reference",
         "--no-progress",
         *extra,
     ]
