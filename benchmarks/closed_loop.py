@@ -42,7 +42,7 @@ from saber_sim.online.closed_loop import RATES, closed_loop_compare
 from saber_sim.online.closed_loop.drive import Setup, run_drives
 from saber_sim.online.closed_loop.episodes import plan
 from saber_sim.online.closed_loop.measures import detections, hours_of, streams
-from saber_sim.online.closed_loop.report import closed_loop_markdown, write_outputs
+from saber_sim.online.closed_loop.report import avoidable, closed_loop_markdown, write_outputs
 from saber_sim.runs import detectors_and_preset
 
 QUANTILES = (0.9, 0.95, 0.99)  # CUSUM references compared in part 2
@@ -129,11 +129,12 @@ def targets(rep: dict) -> list[tuple[str, str, bool]]:
         rows.append(("at 10/h: every class >= 50 %", f"below: {shown}", not low))
     ego = rep["egos"][0]
     endangered = rep["dangerous_classes"]
-    avoidable = [
+    avoidable_classes = [
         b
         for b in endangered
-        if (u := rep["classes"][b][ego]["unwarned"]["collision_rate"])
-        and rep["classes"][b][ego]["oracle"]["collision_rate"] <= u / 3
+        if avoidable(
+            rep["classes"][b][ego]["unwarned"]["collision_rate"], rep["classes"][b][ego]["oracle"]["collision_rate"]
+        )
     ]
     rows.append(
         (
@@ -145,8 +146,8 @@ def targets(rep: dict) -> list[tuple[str, str, bool]]:
     rows.append(
         (
             "oracle collisions <= 1/3 of unwarned in >= 6 of them",
-            f"{len(avoidable)}: " + ", ".join(avoidable),
-            len(avoidable) >= 6,
+            f"{len(avoidable_classes)}: " + ", ".join(avoidable_classes),
+            len(avoidable_classes) >= 6,
         )
     )
     return rows

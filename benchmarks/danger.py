@@ -33,11 +33,9 @@ from saber_sim.data.presets import MAAD_CLASSES, get_preset
 from saber_sim.offline.stress import load_behaviour
 from saber_sim.online.closed_loop.drive import BACKGROUND_VEHICLES, Drive, Setup, run_drives
 from saber_sim.online.closed_loop.episodes import plan
+from saber_sim.online.closed_loop.report import avoidable, endangered
 from saber_sim.util.errors import UserError
 
-ENDANGERED_COLLISIONS = 0.25  # [] an unwarned collision rate at least this endangers the ego
-ENDANGERED_TTC = 0.5  # [] or this share of unwarned drives below 1 s TTC
-AVOIDABLE = 1 / 3  # [] the oracle's collision rate at most this share of the unwarned one
 TARGET_ENDANGERED, TARGET_AVOIDABLE = 8, 6  # MAAD classes
 
 
@@ -60,12 +58,11 @@ class ClassRow:
 
     @property
     def endangered(self) -> bool:
-        return self.collisions[0] >= ENDANGERED_COLLISIONS or self.ttc_below_1[0] >= ENDANGERED_TTC
+        return endangered(self.collisions[0], self.ttc_below_1[0])
 
     @property
     def avoidable(self) -> bool:
-        share = self.oracle_share
-        return share is not None and share <= AVOIDABLE + 1e-9
+        return avoidable(*self.collisions)
 
 
 def class_row(behaviour: str, unwarned: Sequence[Drive], oracle: Sequence[Drive]) -> ClassRow:

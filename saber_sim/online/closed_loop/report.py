@@ -22,7 +22,8 @@ from saber_sim.util.jsonable import plain
 
 FORMAT = "saber-sim-closed-loop-v3"
 DANGER_COLLISIONS = 0.25  #: a class is dangerous when the unwarned ego collides in at least this share
-DANGER_TTC = (1.0, 0.5)  #: or its min TTC is below 1 s [s] in at least half the drives
+DANGER_TTC = 0.5  #: or its min TTC is below 1 s in at least this share of the drives
+AVOIDABLE = 1 / 3  #: a dangerous class is avoidable when the oracle collides at most this share as often
 SUMMARY_BUDGETS = (0.3, 10.0)  #: [1/h] the budgets whose avoided shares the summary figure averages
 BOOTSTRAP = 1000  #: resamples of the anomaly episodes for the summary figure's 95 % interval
 LINE_STYLES = ("-", "--", ":", "-.")  #: the safety curve's line per alarm delay, in order
@@ -191,8 +192,18 @@ def _safety(drives: Sequence[Drive]) -> dict:
     }
 
 
+def endangered(collision_rate: float | None, ttc_below_1: float | None) -> bool:
+    """Whether drives with these shares of collisions and of min TTC below 1 s endanger the ego."""
+    return (collision_rate or 0.0) >= DANGER_COLLISIONS or (ttc_below_1 or 0.0) >= DANGER_TTC
+
+
+def avoidable(unwarned_collisions: float | None, oracle_collisions: float | None) -> bool:
+    """Whether the oracle's collision rate is at most :data:`AVOIDABLE` of the unwarned one (which is > 0)."""
+    return bool(unwarned_collisions) and (oracle_collisions or 0.0) <= AVOIDABLE * unwarned_collisions + 1e-9
+
+
 def _dangerous(unwarned: dict) -> bool:
-    return (unwarned["collision_rate"] or 0.0) >= DANGER_COLLISIONS or (unwarned["ttc_below_1"] or 0.0) >= DANGER_TTC[1]
+    return endangered(unwarned["collision_rate"], unwarned["ttc_below_1"])
 
 
 def _summary(drives: Mapping, name: str, delay: float, budgets: Sequence[float], seed: int) -> dict:
