@@ -1,7 +1,7 @@
 """Detection at low false-alarm budgets, on recorded closed-loop drives: detectors and their ablations side by side.
 
     python benchmarks/detection.py --cache DIR --checkpoint RUN [RUN ...] [--model cvm] [--rates 1 10 100]
-                                   [--workers 2]
+                                   [--per-regime] [--alarms OUT [--alarm-rate 1]] [--workers 2]
 
 ``DIR`` is a drive cache of ``saber-sim closed-loop --cache DIR`` (its calibration, normal and
 unwarned anomaly drives, for the first ego). Every detector scores the same recorded drives; its
@@ -11,7 +11,9 @@ printed per detector and budget: measured false alarms per hour,
 detected share of the anomaly episodes and mean delay, then the detected share of every class.
 No ego is driven: the figures are those of the closed loop's operating curve, at a fraction of
 its cost, for choosing scores and rules on a development stream (give the cache of another
-``--seed`` than the one the figures are reported on).
+``--seed`` than the one the figures are reported on). ``--alarms OUT`` writes every detector's rule
+at ``--alarm-rate`` (per regime with ``--per-regime``) as ``OUT/alarm-<i>-<model>.json``: the rule
+a closed-loop run of the same cache writes, for the wrapper or ``closed-loop --alarm``.
 """
 
 from __future__ import annotations
@@ -24,9 +26,12 @@ from pathlib import Path
 import numpy as np
 
 from saber_sim.cli import run_reporting_errors
+from saber_sim.online.closed_loop import FALSE_ALARMS_PER_HOUR
 from saber_sim.online.closed_loop.cache import read_records, score_cached, table_files
 from saber_sim.online.closed_loop.drive import Setup
 from saber_sim.online.closed_loop.measures import alarms_raised, calibrate_rules, detections, hours_of
+from saber_sim.models.base import Detector
+from saber_sim.online.alarms import AlarmRule
 from saber_sim.runs import detectors_and_preset
 from saber_sim.util.errors import UserError
 
@@ -38,14 +43,22 @@ def main() -> None:
     ap.add_argument("--model", nargs="+", default=[], choices=("cvm",))
     ap.add_argument("--rates", type=float, nargs="+", default=[1.0, 10.0, 100.0])
     ap.add_argument("--per-regime", action="store_true", help="also the rules calibrated per driving regime")
+    ap.add_argument("--alarms", type=Path, help="write each detector's rule at --alarm-rate to this folder")
+    ap.add_argument("--alarm-rate", type=float, default=FALSE_ALARMS_PER_HOUR, help="[1/h] the budget of --alarms")
     ap.add_argument("--workers", type=int, default=2)
     args = ap.parse_args()
+    rates = sorted({*args.rates, args.alarm_rate} if args.alarms else set(args.rates))
     cache = Path(args.cache)
-    detectors, preset = detectors_and_preset(args.checkpoint, args.model)
     meta = json.loads((cache / "meta.json").read_text())
+    # untrained models alone are compared on the cache's preset
+    cached = None if args.checkpoint else f"{meta['preset']['name']}-v{meta['preset']['version']}"
+    detectors, preset = detectors_and_preset(args.checkpoint, args.model, cached)
     if meta.get("preset") != json.loads(json.dumps(preset.to_dict())):
         raise UserError(f"{cache} holds drives of another preset than the runs' ({preset.id}); give a cache of theirs")
     setup = Setup(preset, tuple(detectors), meta["background_vehicles"])
+    taken = [rule_path(args.alarms, i, d) for i, d in enumerate(detectors)] if args.alarms else []
+    if any(p.exists() for p in taken):
+        raise UserError(f"{next(p for p in taken if p.exists())} exists; give another --alarms folder (nothing is overwritten)")
     groups = read_records(cache)
     first = meta["egos"][0]["name"]
     drives = {
@@ -63,7 +76,9 @@ def main() -> None:
     variants += [(which, True) for which in range(len(detectors))] if args.per_regime else []
     for which, per_regime in variants:
         det = detectors[which]
-        rules = calibrate_rules(setup, which, drives["calibration"], args.rates, meta["seed"], behaviours, per_regime)
+        rules = calibrate_rules(setup, which, drives["calibration"], rates, meta["seed"], behaviours, per_regime)
+        if args.alarms and per_regime == args.per_regime:
+            save_rule(rules[args.alarm_rate], rule_path(args.alarms, which, det), args.alarm_rate)
         name = det.name + (", per regime" if per_regime else "")
         for rate, rule in sorted(rules.items()):
             if rule is None:
@@ -80,6 +95,19 @@ def main() -> None:
                 f"| {name} | {rate:g} | {fa:.1f} | {100 * len(hits) / max(len(started), 1):.1f} | "
                 f"{np.mean(hits) if hits else float('nan'):.2f} | " + " | ".join(by_class) + " |"
             )
+
+
+def rule_path(folder: Path, which: int, detector: Detector) -> Path:
+    """Where ``--alarms`` writes detector ``which``'s rule: the closed loop's name for it."""
+    return folder / f"alarm-{which}-{detector.name}.json"
+
+
+def save_rule(rule: AlarmRule | None, path: Path, rate: float) -> None:
+    """Write ``rule`` (None: the calibration hours were too few for ``rate``) to ``path``."""
+    if rule is None:
+        raise UserError(f"the calibration drives are too few hours for {rate:g} alarms per hour; give a larger rate")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    rule.save(path)
 
 
 if __name__ == "__main__":

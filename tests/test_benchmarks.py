@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from saber_sim.offline.training import load_splits, make_detector
+from saber_sim.util.errors import UserError
 
 BENCHMARKS = sorted((Path(__file__).parents[1] / "benchmarks").glob("*.py"))
 
@@ -67,3 +68,23 @@ def test_the_episodes_needed_to_tell_two_summary_figures_apart(monkeypatch):
     assert module.episodes_to_separate(fig(0.3, 0.1, 0.5), fig(0.5, 0.3, 0.7)) == pytest.approx(4.0)
     assert module.episodes_to_separate(fig(0.4, 0.2, 0.6), fig(0.4, 0.3, 0.5)) is None  # equal figures
     assert module.episodes_to_separate(fig(0.4, 0.2, 0.6), {"avoided_share": None, "ci95": None}) is None
+
+
+def test_detection_writes_the_rule_a_closed_loop_run_of_the_same_cache_writes(tmp_path, monkeypatch, capsys):
+    from saber_sim.cli import main as cli
+
+    loop = ["closed-loop", "--model", "cvm", "--preset", "tiny", "--behaviours", "wrong_way", "--episodes", "1"]
+    sizes = ["--calibration-hours", "0.01", "--normal-hours", "0.005", "--rates", "600", "--false-alarms-per-hour", "600"]
+    sizes += ["--one-reference"]  # a rule per regime needs more hours of calibration than a test drives
+    cache, out = tmp_path / "cache", tmp_path / "cl"
+    assert cli([*loop, *sizes, "--cache", str(cache), "--out", str(out), "--no-progress"]) == 0
+    module = _load(next(p for p in BENCHMARKS if p.stem == "detection"), monkeypatch)
+    argv = ["detection.py", "--cache", str(cache), "--model", "cvm", "--rates", "600", "--workers", "1"]
+    monkeypatch.setattr("sys.argv", [*argv, "--alarms", str(tmp_path / "rules"), "--alarm-rate", "600"])
+    module.main()
+    assert "| cvm | 600 |" in capsys.readouterr().out
+    written = tmp_path / "rules" / "alarm-0-cvm.json"
+    assert written.read_text() == (out / "alarm.json").read_text()
+    with pytest.raises(UserError, match="alarm-0-cvm.json exists; give another --alarms folder"):
+        module.main()
+    assert written.read_text() == (out / "alarm.json").read_text()
