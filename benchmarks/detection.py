@@ -26,12 +26,12 @@ from pathlib import Path
 import numpy as np
 
 from saber_sim.cli import run_reporting_errors
+from saber_sim.models.base import Detector
+from saber_sim.online.alarms import AlarmRule
 from saber_sim.online.closed_loop import FALSE_ALARMS_PER_HOUR
 from saber_sim.online.closed_loop.cache import read_records, score_cached, table_files
 from saber_sim.online.closed_loop.drive import Setup
 from saber_sim.online.closed_loop.measures import alarms_raised, calibrate_rules, detections, hours_of
-from saber_sim.models.base import Detector
-from saber_sim.online.alarms import AlarmRule
 from saber_sim.runs import detectors_and_preset
 from saber_sim.util.errors import UserError
 
@@ -56,9 +56,9 @@ def main() -> None:
     if meta.get("preset") != json.loads(json.dumps(preset.to_dict())):
         raise UserError(f"{cache} holds drives of another preset than the runs' ({preset.id}); give a cache of theirs")
     setup = Setup(preset, tuple(detectors), meta["background_vehicles"])
-    taken = [rule_path(args.alarms, i, d) for i, d in enumerate(detectors)] if args.alarms else []
-    if any(p.exists() for p in taken):
-        raise UserError(f"{next(p for p in taken if p.exists())} exists; give another --alarms folder (nothing is overwritten)")
+    for path in (rule_path(args.alarms, i, d) for i, d in enumerate(detectors)) if args.alarms else ():
+        if path.exists():
+            raise UserError(f"{path} exists; give another --alarms folder (nothing is overwritten)")
     groups = read_records(cache)
     first = meta["egos"][0]["name"]
     drives = {

@@ -74,8 +74,9 @@ def test_detection_writes_the_rule_a_closed_loop_run_of_the_same_cache_writes(tm
     from saber_sim.cli import main as cli
 
     loop = ["closed-loop", "--model", "cvm", "--preset", "tiny", "--behaviours", "wrong_way", "--episodes", "1"]
-    sizes = ["--calibration-hours", "0.01", "--normal-hours", "0.005", "--rates", "600", "--false-alarms-per-hour", "600"]
-    sizes += ["--one-reference"]  # a rule per regime needs more hours of calibration than a test drives
+    sizes = ["--calibration-hours", "0.01", "--normal-hours", "0.005", "--rates", "600"]
+    # one reference: a rule per regime needs more hours of calibration than a test drives
+    sizes += ["--false-alarms-per-hour", "600", "--one-reference"]
     cache, out = tmp_path / "cache", tmp_path / "cl"
     assert cli([*loop, *sizes, "--cache", str(cache), "--out", str(out), "--no-progress"]) == 0
     module = _load(next(p for p in BENCHMARKS if p.stem == "detection"), monkeypatch)
