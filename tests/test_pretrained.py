@@ -26,21 +26,39 @@ RUNS = sorted(p.parent for p in PRETRAINED.glob("*/checkpoint.pt"))
 REPORT = json.loads((PRETRAINED / "metrics.json").read_text())
 
 
+ENSEMBLE = "saber-vae+lane-residual+cvm"
+MODELS = ("saber-vae", "saber-ae", ENSEMBLE)
+TRAINED = [run for run in RUNS if not run.name.startswith(ENSEMBLE)]  # the ensemble trains no network itself
+
+
 def test_every_model_and_seed_is_shipped_with_its_recorded_metrics():
     names = {run.name for run in RUNS}
-    assert names == {f"{m}-seed{s}" for m in ("saber-vae", "saber-ae") for s in range(5)}
+    assert names == {f"{m}-seed{s}" for m in MODELS for s in range(5)}
     recorded = {(r["model"], r["seed"]) for r in REPORT["runs"]}
-    assert {(m, s) for m in ("saber-vae", "saber-ae") for s in range(5)} <= recorded
+    assert {(m, s) for m in MODELS for s in range(5)} <= recorded
 
 
 @pytest.mark.parametrize("run", RUNS, ids=lambda p: p.name)
 def test_shipped_run_loads_as_a_finished_fast_recipe_run_of_the_frozen_preset(run):
     path, ckpt = load_finished_run(run)
-    assert ckpt["complete"] and ckpt["config"]["train"]["recipe"] == "fast"
+    configs = [m["config"] for m in ckpt["config"]["members"]] if "members" in ckpt["config"] else [ckpt["config"]]
+    assert ckpt["complete"] and all(c["train"]["recipe"] == "fast" for c in configs if "train" in c)
     assert ckpt["dataset"]["preset"] == "maad-v3" and ckpt["dataset"]["seed"] == 0
     assert ckpt["dataset"]["content_hash"] == REPORT["dataset"]["content_hash"]
     assert path.stat().st_size < 1_000_000
     detector_from_checkpoint(ckpt)
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_the_shipped_ensembles_network_is_the_shipped_saber_vae_of_its_seed(seed):
+    import torch
+
+    ensemble = load_detector(PRETRAINED / f"{ENSEMBLE}-seed{seed}")
+    vae = load_detector(PRETRAINED / f"saber-vae-seed{seed}")
+    member = ensemble.members[0]
+    assert member.name == "saber-vae" and member.threshold_ == vae.threshold_
+    mine, shipped = member.module.state_dict(), vae.module.state_dict()
+    assert mine.keys() == shipped.keys() and all(torch.equal(mine[k], shipped[k]) for k in mine)
 
 
 @pytest.fixture(scope="module")
@@ -52,15 +70,16 @@ def maad(tmp_path_factory) -> Path:
 
 
 @pytest.mark.slow
-def test_a_regenerated_preset_reproduces_a_shipped_runs_test_auroc(maad):
+@pytest.mark.parametrize("model", ["saber-vae", ENSEMBLE])
+def test_a_regenerated_preset_reproduces_a_shipped_runs_test_auroc(maad, model):
     meta = read_meta(maad)
     assert meta["content_hash"] == REPORT["dataset"]["content_hash"]
-    path, ckpt = load_finished_run(PRETRAINED / "saber-vae-seed0")
+    path, ckpt = load_finished_run(PRETRAINED / f"{model}-seed0")
     check_compatible(ckpt, meta, path)
     test = read_dataset(maad, ("test",))["test"]
     frames, _ = score_frames(detector_from_checkpoint(ckpt), frame_tensors(test, float(meta["dt"])))
-    measured = run_metrics(frame_table(test), frames.assign(model="saber-vae", seed=0))["overall"].iloc[0]
-    recorded = pd.DataFrame(REPORT["runs"]).set_index(["model", "seed"]).loc[("saber-vae", 0)]
+    measured = run_metrics(frame_table(test), frames.assign(model=model, seed=0))["overall"].iloc[0]
+    recorded = pd.DataFrame(REPORT["runs"]).set_index(["model", "seed"]).loc[(model, 0)]
     for metric in ("auroc", "aupr_abnormal"):
         assert measured[metric] == pytest.approx(recorded[metric], abs=1e-6)
 
@@ -75,7 +94,7 @@ def test_every_shipped_run_has_trained_its_reconstruction(maad):
     bench = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(bench)
     val = frame_tensors(read_dataset(maad, ("val",))["val"], float(read_meta(maad)["dt"]))
-    for run in RUNS:
+    for run in TRAINED:
         e = bench.errors_by_neighbours(load_detector(run), val)
         seen = e["others"] > 0
         model, zero = e["reconstruction"][seen].mean(), e["zero"][seen].mean()
@@ -111,8 +130,9 @@ def test_the_online_wrapper_scores_with_a_shipped_run_folder():
 ALARMS = sorted(PRETRAINED.glob("*/alarm.json"))
 
 
-def test_the_closed_loops_rules_ship_beside_their_runs():
-    assert [p.parent.name for p in ALARMS] == ["saber-ae-seed0", "saber-vae-seed0"]
+def test_the_alarm_rules_ship_beside_their_runs():
+    ensembles = [f"{ENSEMBLE}-seed{s}" for s in range(5)]
+    assert sorted(p.parent.name for p in ALARMS) == sorted(["saber-ae-seed0", "saber-vae-seed0", *ensembles])
 
 
 @pytest.mark.parametrize("path", ALARMS, ids=lambda p: p.parent.name)
