@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from saber_sim.cli import run_reporting_errors
+from saber_sim.data.presets import preset_from_config
 from saber_sim.models.base import Detector
 from saber_sim.online.alarms import AlarmRule
 from saber_sim.online.closed_loop import FALSE_ALARMS_PER_HOUR
@@ -51,7 +52,7 @@ def main() -> None:
     cache = Path(args.cache)
     meta = json.loads((cache / "meta.json").read_text())
     # untrained models alone are compared on the cache's preset
-    cached = None if args.checkpoint else f"{meta['preset']['name']}-v{meta['preset']['version']}"
+    cached = None if args.checkpoint else preset_from_config(meta["preset"]).id
     detectors, preset = detectors_and_preset(args.checkpoint, args.model, cached)
     if meta.get("preset") != json.loads(json.dumps(preset.to_dict())):
         raise UserError(f"{cache} holds drives of another preset than the runs' ({preset.id}); give a cache of theirs")
