@@ -70,15 +70,15 @@ def test_the_episodes_needed_to_tell_two_summary_figures_apart(monkeypatch):
     assert module.episodes_to_separate(fig(0.4, 0.2, 0.6), {"avoided_share": None, "ci95": None}) is None
 
 
-def test_detection_writes_the_rule_a_closed_loop_run_of_the_same_cache_writes(tmp_path, monkeypatch, capsys):
+def test_detection_writes_the_rule_a_closed_loop_run_of_the_same_cache_writes(
+    tmp_path, monkeypatch, capsys, closed_loop_sizes
+):
     from saber_sim.cli import main as cli
 
     loop = ["closed-loop", "--model", "cvm", "--preset", "tiny", "--behaviours", "wrong_way", "--episodes", "1"]
-    sizes = ["--calibration-hours", "0.01", "--normal-hours", "0.005", "--rates", "600"]
-    # one reference: a rule per regime needs more hours of calibration than a test drives
-    sizes += ["--false-alarms-per-hour", "600", "--one-reference"]
     cache, out = tmp_path / "cache", tmp_path / "cl"
-    assert cli([*loop, *sizes, "--cache", str(cache), "--out", str(out), "--no-progress"]) == 0
+    argv = [*loop, *closed_loop_sizes, "--rates", "600", "--cache", str(cache), "--out", str(out), "--no-progress"]
+    assert cli(argv) == 0  # one reference (the sizes' rule): a rule per regime needs more hours than a test drives
     module = _load(next(p for p in BENCHMARKS if p.stem == "detection"), monkeypatch)
     argv = ["detection.py", "--cache", str(cache), "--model", "cvm", "--rates", "600", "--workers", "1"]
     monkeypatch.setattr("sys.argv", [*argv, "--alarms", str(tmp_path / "rules"), "--alarm-rate", "600"])
