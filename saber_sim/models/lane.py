@@ -27,8 +27,9 @@ STILL = 0.05  # [m] per step: slower than this, a vehicle's heading is not read 
 QUANTILE = 0.99  # of normal residuals: the unit of each residual
 
 
-def lane_frame(batch: WindowBatch) -> tuple[np.ndarray, np.ndarray]:
-    """``(offset [m], heading [rad])`` ``(B, T, N)`` of every vehicle step (see the module docstring)."""
+def lane_axes(batch: WindowBatch) -> tuple[np.ndarray, np.ndarray]:
+    """``(along, left)`` ``(B, T, N, 2)``: the occupied lane's unit direction (towards its front node) and its
+    unit normal to the driver's left, from the lane nodes alone (see the module docstring)."""
     front = batch.L[..., 0, :].astype(float)
     side = np.where(batch.L_mask[..., 1:2], batch.L[..., 1, :], batch.L[..., 2, :]).astype(float)
     has_side = batch.L_mask[..., 1] | batch.L_mask[..., 2]
@@ -37,7 +38,13 @@ def lane_frame(batch: WindowBatch) -> tuple[np.ndarray, np.ndarray]:
     normal = np.where((length > 1e-6) & has_side[..., None], normal / np.maximum(length, 1e-6), [0.0, 1.0])
     along = np.stack([normal[..., 1], -normal[..., 0]], axis=-1)
     along *= np.sign(np.sum(along * front, axis=-1, keepdims=True) + 1e-12)
-    offset = np.abs(np.sum(front * normal, axis=-1))
+    return along, np.stack([-along[..., 1], along[..., 0]], axis=-1)
+
+
+def lane_frame(batch: WindowBatch) -> tuple[np.ndarray, np.ndarray]:
+    """``(offset [m], heading [rad])`` ``(B, T, N)`` of every vehicle step (see the module docstring)."""
+    along, left = lane_axes(batch)
+    offset = np.abs(np.sum(batch.L[..., 0, :].astype(float) * left, axis=-1))
     X = batch.X.astype(float)
     cos = np.sum(X * along, axis=-1)
     sin = along[..., 0] * X[..., 1] - along[..., 1] * X[..., 0]

@@ -1,0 +1,177 @@
+"""Multi-horizon prediction: forecast each vehicle up to 2.6 s ahead, score the error at every horizon.
+
+A one-step prediction error hardly grows on a slow drift; an error over seconds does. From the
+state of a vehicle at an origin step ``k`` of the window, a ridge regression fitted on normal
+driving forecasts its displacement ``c_{k+h} - c_k`` at each horizon ``h`` (:data:`HORIZONS`, in
+steps), in the lane's frame at ``k`` (along the lane, to its left; ``saber_sim.models.lane``), so
+that both carriageways share one model. The state (:func:`origin_features`): the last
+:data:`HISTORY` displacements and the signed offset from the lane's centre in that frame,
+whether a lane exists to either side, and the nearest vehicle ahead in the lane (inverse gap
+and closing speed), so that lane keeping, lane changes and following a slower leader are
+normal.
+
+A step ``j`` of a window is scored by the forecasts made ``h`` steps before it, inside the window:
+each horizon's error [m] over its :data:`QUANTILE` on normal training forecasts, the largest of
+them (NaN where no horizon fits before ``j``). The step that ends a window (the online score)
+is forecast from every horizon, only from frames up to it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from saber_sim.features import NEIGHBOUR_RADIUS, WINDOW, FrameTensors, WindowBatch, gather, window_starts
+from saber_sim.models.base import Detector
+from saber_sim.models.lane import lane_axes
+from saber_sim.util.errors import UserError
+
+#: [steps] 0.2-2.6 s at 5 Hz (13 leaves HISTORY steps in a 15-step window), chosen on a development stream
+HORIZONS = (1, 3, 6, 9, 13)
+HISTORY = 2  #: displacements of the state a forecast starts from (speed and acceleration)
+QUANTILE = 0.99  #: of normal forecast errors at a horizon: that horizon's unit
+RIDGE = 1e-3  #: ridge penalty on the standardised features
+SAME_LANE = 2.0  # [m] a vehicle within this lateral distance, ahead, is in the lane
+MIN_GAP = 2.0  # [m] gaps below this count as this (the inverse gap stays bounded)
+FIT_STRIDE = 5  # [steps] between the training windows' starts: forecasts overlap less, fitting stays fast
+
+
+def origin_features(batch: WindowBatch, history: int = HISTORY) -> np.ndarray:
+    """The forecast state ``(B, T, N, F)`` of every vehicle step (see the module docstring); steps before
+    ``history - 1`` repeat the first displacement."""
+    along, left = lane_axes(batch)
+    X = batch.X.astype(float)
+    past = [
+        np.concatenate([np.repeat(X[:, :1], lag, axis=1), X[:, : X.shape[1] - lag]], axis=1) for lag in range(history)
+    ]
+    motion = [np.sum(x * axis, axis=-1) for x in past for axis in (along, left)]
+    offset = -np.sum(batch.L[..., 0, :].astype(float) * left, axis=-1)
+    rel = batch.R.astype(float)  # (B, T, N, N, 2): c^j - c^i
+    ahead = np.einsum("btijk,btik->btij", rel, along)
+    lateral = np.einsum("btijk,btik->btij", rel, left)
+    n = rel.shape[2]
+    in_lane = batch.R_mask & ~np.eye(n, dtype=bool) & (ahead > 0) & (np.abs(lateral) < SAME_LANE)
+    gap = np.where(in_lane, ahead, np.inf)
+    leader = np.argmin(gap, axis=-1)  # (B, T, N)
+    has_leader = np.isfinite(np.min(gap, axis=-1))
+    inverse_gap = np.where(has_leader, 1.0 / np.maximum(np.min(gap, axis=-1), MIN_GAP), 0.0)
+    leader_step = np.take_along_axis(X, leader[..., None], axis=2)  # (B, T, N, 2)
+    closing = np.where(has_leader, np.sum((X - leader_step) * along, axis=-1), 0.0)
+    sides = [batch.L_mask[..., 1].astype(float), batch.L_mask[..., 2].astype(float)]
+    return np.stack([*motion, offset, *sides, inverse_gap, closing, closing * inverse_gap], axis=-1)
+
+
+def displacement_ahead(batch: WindowBatch, h: int) -> np.ndarray:
+    """``(B, T - h, N, 2)``: ``c_{k+h} - c_k`` of every origin ``k`` in the lane's frame at ``k`` (along, left)."""
+    along, left = lane_axes(batch)
+    d = (batch.C[:, h:] - batch.C[:, :-h]).astype(float)
+    return np.stack([np.sum(d * along[:, :-h], axis=-1), np.sum(d * left[:, :-h], axis=-1)], axis=-1)
+
+
+class MultiHorizon(Detector):
+    """The multi-horizon forecaster (see the module docstring); ridge regressions fitted on normal frames, no
+    torch. ``horizons`` [steps] and ``history`` must leave room in the window: ``history - 1 + max(horizons) <
+    window``."""
+
+    name = "multi-horizon"
+    fitted = True
+
+    def __init__(
+        self,
+        window: int = WINDOW,
+        radius: float = NEIGHBOUR_RADIUS,
+        batch_size: int = 256,
+        horizons: Sequence[int] = HORIZONS,
+        history: int = HISTORY,
+    ) -> None:
+        super().__init__(window, radius, batch_size)
+        self.horizons = check_horizons(horizons, history, window)
+        self.history = history
+        self.mean: np.ndarray | None = None  # (F,) feature standardisation
+        self.std: np.ndarray | None = None
+        self.weights: np.ndarray | None = None  # (H, F + 1, 2) ridge weights per horizon, the last row the bias
+        self.scales: np.ndarray | None = None  # (H,) [m] the normal forecast errors' QUANTILE
+
+    # -- fitting ----------------------------------------------------------------------------
+    def _fit(self, train: FrameTensors, val: FrameTensors | None, **options: Any) -> None:
+        starts = window_starts(train, self.window, stride=FIT_STRIDE)
+        if len(starts) == 0:
+            raise UserError(f"{self.name}: no training windows of {self.window} steps; generate longer train episodes")
+        pairs: list[list[tuple[np.ndarray, np.ndarray]]] = [[] for _ in self.horizons]
+        for i in range(0, len(starts), self.eval_batch_size):
+            batch = gather(train, starts[i : i + self.eval_batch_size], self.window, self.radius)
+            features = origin_features(batch, self.history)
+            for h, out in zip(self.horizons, pairs):
+                out.append(self._pairs(batch, features, h))
+        stacked = [(np.concatenate([f for f, _ in p]), np.concatenate([y for _, y in p])) for p in pairs]
+        first = stacked[0][0]
+        self.mean, self.std = first.mean(axis=0), np.maximum(first.std(axis=0), 1e-6)
+        weights, scales = [], []
+        for features, target in stacked:
+            A = self._design(features)
+            penalty = RIDGE * len(A) * np.diag(np.r_[np.ones(A.shape[1] - 1), 0.0])
+            w = np.linalg.solve(A.T @ A + penalty, A.T @ target)
+            weights.append(w)
+            scales.append(max(float(np.quantile(np.linalg.norm(A @ w - target, axis=-1), QUANTILE)), 1e-6))
+        self.weights, self.scales = np.stack(weights), np.asarray(scales)
+
+    def _pairs(self, batch: WindowBatch, features: np.ndarray, h: int) -> tuple[np.ndarray, np.ndarray]:
+        """``(features, displacement h steps ahead)`` of every origin in the windows with a full state."""
+        first = self.history - 1
+        f = features[:, first : features.shape[1] - h]
+        y = displacement_ahead(batch, h)[:, first:]
+        keep = np.broadcast_to(batch.vehicle_mask[:, None, :], f.shape[:3])
+        return f[keep], y[keep]
+
+    def _design(self, features: np.ndarray) -> np.ndarray:
+        """Standardised features with a bias column."""
+        f = (features - self.mean) / self.std
+        return np.concatenate([f, np.ones(f.shape[:-1] + (1,))], axis=-1)
+
+    # -- scoring ----------------------------------------------------------------------------
+    def forecast_errors(self, batch: WindowBatch) -> np.ndarray:
+        """``(H, B, T, N)`` [m]: at step ``j``, the error of the forecast made ``h`` steps before (NaN where
+        the origin lies before the window's first full state)."""
+        if self.weights is None:
+            raise RuntimeError(f"{self.name}: fit it on normal frames first")
+        f = self._design(origin_features(batch, self.history))
+        B, T, N = f.shape[:3]
+        out = np.full((len(self.horizons), B, T, N), np.nan)
+        for i, h in enumerate(self.horizons):
+            origin = slice(self.history - 1, T - h)
+            guess = f[:, origin] @ self.weights[i]
+            truth = displacement_ahead(batch, h)[:, self.history - 1 :]
+            out[i, :, self.history - 1 + h :] = np.linalg.norm(guess - truth, axis=-1)
+        return np.where(batch.vehicle_mask[None, :, None, :], out, np.nan)
+
+    def window_errors(self, batch: WindowBatch) -> np.ndarray:
+        errors = self.forecast_errors(batch) / self.scales[:, None, None, None]
+        return np.where(np.isnan(errors).all(axis=0), np.nan, np.nanmax(np.nan_to_num(errors, nan=-np.inf), axis=0))
+
+    # -- persistence ------------------------------------------------------------------------
+    def config_dict(self) -> dict[str, Any]:
+        return {**super().config_dict(), "horizons": list(self.horizons), "history": self.history}
+
+    def state(self) -> dict[str, Any]:
+        names = ("mean", "std", "weights", "scales")
+        return {k: None if getattr(self, k) is None else getattr(self, k).tolist() for k in names}
+
+    def load_state(self, state: dict[str, Any]) -> None:
+        for key in ("mean", "std", "weights", "scales"):
+            setattr(self, key, None if state[key] is None else np.asarray(state[key], float))
+
+
+def check_horizons(horizons: Sequence[int], history: int, window: int) -> tuple[int, ...]:
+    """``horizons`` [steps] as a sorted tuple, or a one-line UserError unless each fits in the window."""
+    if not (isinstance(history, int) and not isinstance(history, bool) and 1 <= history < window):
+        raise UserError(f"multi-horizon history must be an integer from 1 to {window - 1} steps, got {history!r}")
+    ok = len(horizons) > 0 and all(isinstance(h, int) and not isinstance(h, bool) and h >= 1 for h in horizons)
+    longest = window - history
+    if not ok or len(set(horizons)) != len(horizons) or max(horizons) > longest:
+        raise UserError(
+            f"multi-horizon horizons must be distinct integers from 1 to {longest} steps (a {window}-step window "
+            f"less the {history}-step history the forecast starts from), got {list(horizons)!r}; shorten them"
+        )
+    return tuple(sorted(int(h) for h in horizons))

@@ -1,0 +1,114 @@
+"""Multi-horizon prediction: causal forecasts, errors that grow on a drift, persistence, the live round trip."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from saber_sim.data.generator import generate_tables
+from saber_sim.data.presets import customise, get_preset
+from saber_sim.features import frame_tensors, gather, window_starts
+from saber_sim.models import load_detector, new_detector
+from saber_sim.models.horizon import MultiHorizon
+from saber_sim.online import AnomalyScoreWrapper
+from saber_sim.scoring import score_table
+from saber_sim.util.errors import UserError
+
+
+@pytest.fixture(scope="module")
+def drifts():
+    """Normal episodes and severe right-spreading ones, generated, and a multi-horizon model fitted on them."""
+    preset = customise(
+        get_preset("tiny"),
+        train_episodes=6,
+        val_episodes=2,
+        test_normal_episodes=2,
+        test_per_class=2,
+        behaviours=("right_spreading",),
+        intensity=(0.9, 1.0),
+    )
+    tables = generate_tables(preset, 0)
+    train, val = (frame_tensors(tables[k], preset.dt) for k in ("train", "val"))
+    return preset, tables, new_detector("multi-horizon").fit(train, val)
+
+
+def test_a_score_at_t_uses_no_frame_after_t(drifts):
+    preset, tables, det = drifts
+    test = tables["test"]
+    episode = test[test["episode_id"] == test["episode_id"].min()]
+    cut = int(episode["t"].max()) // 2
+    full = det.causal_vehicle_scores(frame_tensors(episode, preset.dt))
+    head = det.causal_vehicle_scores(frame_tensors(episode[episode["t"] <= cut], preset.dt))
+    assert np.isfinite(head).any()
+    np.testing.assert_array_equal(full[: cut + 1], head)
+
+
+def test_a_drift_stands_out_from_normal_driving_in_forecasts_seconds_ahead_not_one_step_ahead(drifts):
+    preset, tables, det = drifts
+    frames = frame_tensors(tables["test"], preset.dt)
+    starts = window_starts(frames, det.window)
+    batch = gather(frames, starts, det.window, det.radius)
+    errors = det.forecast_errors(batch)[:, :, -1]  # (H, B, N): the online step of every window
+    label = frames.label[starts + det.window - 1]
+    drifting, normal = label == 1, label == 0
+    ratio = [np.median(e[drifting & np.isfinite(e)]) / np.median(e[normal & np.isfinite(e)]) for e in errors]
+    assert ratio[0] < 2 and max(ratio[2:]) > 4  # a one-step forecast hardly sees the drift; one seconds ahead does
+
+
+def test_it_saves_loads_and_scores_as_before(drifts, tmp_path):
+    preset, tables, det = drifts
+    test = frame_tensors(tables["test"], preset.dt)
+    det.save(tmp_path / "mh.pt")
+    again = load_detector(tmp_path / "mh.pt")
+    assert isinstance(again, MultiHorizon) and again.horizons == det.horizons and again.threshold_ == det.threshold_
+    np.testing.assert_array_equal(det.causal_vehicle_scores(test), again.causal_vehicle_scores(test))
+
+
+def test_the_wrappers_live_scores_equal_the_causal_offline_scores(drifts):
+    from envs.divided_highway import DividedHighwayEnv
+    from policies.ego import PassiveEgo
+    from saber_sim.online.closed_loop.drive import Setup, drive, recorder_of
+    from saber_sim.online.closed_loop.episodes import plan
+    from saber_sim.online.closed_loop.warnings import Unwarned
+
+    preset, _, det = drifts
+    setup = Setup(preset, (det,), background_vehicles=1)
+    ep = plan(preset, ["right_spreading"], 1, 0.0, 0, "anomaly")[0]
+    drv = drive(
+        DividedHighwayEnv(config=setup.env_config(PassiveEgo())), PassiveEgo(), ep, Unwarned(), recorder_of(setup)
+    )
+    _, offline = score_table(det, drv.table, preset.dt, causal=True)
+    wrapper = AnomalyScoreWrapper(
+        DividedHighwayEnv(config=setup.env_config(PassiveEgo())), det, block=preset.block, score_ego=False
+    )
+    _, info = wrapper.reset(seed=ep.env_seed, options={"config": ep.env_config()})
+    scored = 0
+    for t in range(drv.steps - 1):
+        expected = offline[(offline["t"] == t) & offline["score"].notna() & (offline["vehicle_id"] != drv.ego_id)]
+        assert info["vehicle_scores"] == pytest.approx(dict(zip(expected["vehicle_id"], expected["score"])))
+        scored += len(expected)
+        info = wrapper.step(PassiveEgo().act(wrapper))[4]
+    assert scored > 0
+
+
+@pytest.mark.parametrize(
+    "options, message",
+    [
+        ({"horizons": (5, 20)}, "from 1 to 13 steps"),
+        ({"horizons": (0,)}, "from 1 to 13 steps"),
+        ({"horizons": ()}, "horizons must be distinct integers"),
+        ({"horizons": (5, 5)}, "distinct"),
+        ({"history": 0}, "history must be an integer from 1 to 14"),
+        ({"history": 15}, "history must be an integer from 1 to 14"),
+    ],
+)
+def test_a_horizon_beyond_the_window_is_a_one_line_error(options, message):
+    with pytest.raises(UserError, match=message):
+        MultiHorizon(**options)
+
+
+def test_episodes_shorter_than_the_window_are_a_clear_error(drifts):
+    preset, tables, _ = drifts
+    short = tables["train"][tables["train"]["t"] < 10]
+    with pytest.raises(UserError, match="no training windows of 15 steps"):
+        MultiHorizon().fit(frame_tensors(short, preset.dt))
