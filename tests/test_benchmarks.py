@@ -3,8 +3,7 @@
 from __future__ import annotations
 
 import importlib.util
-import os
-import subprocess
+import runpy
 import sys
 from pathlib import Path
 
@@ -39,12 +38,14 @@ def test_benchmark_imports_and_prints_its_usage(script, monkeypatch, capsys):
     assert capsys.readouterr().out.startswith(f"usage: {script.name}")
 
 
-def test_a_benchmark_reports_bad_input_as_one_line(tmp_path):
+def test_a_benchmark_reports_bad_input_as_one_line(tmp_path, monkeypatch, capsys):
     script = Path(__file__).parents[1] / "benchmarks" / "quality.py"
-    argv = [sys.executable, str(script), "--models", "nope", "--data", str(tmp_path / "none"), "--out", str(tmp_path)]
-    done = subprocess.run(argv, capture_output=True, text=True, env={**os.environ, "OMP_NUM_THREADS": "1"})
-    lines = done.stderr.splitlines()
-    assert done.returncode == 2 and len(lines) == 1 and lines[0].startswith("quality.py: error: "), done.stderr
+    argv = [str(script), "--models", "nope", "--data", str(tmp_path / "none"), "--out", str(tmp_path)]
+    monkeypatch.setattr("sys.argv", argv)
+    with pytest.raises(SystemExit) as stop:
+        runpy.run_path(str(script), run_name="__main__")  # the script as run, its own __main__ block
+    lines = capsys.readouterr().err.splitlines()
+    assert stop.value.code == 2 and len(lines) == 1 and lines[0].startswith("quality.py: error: "), lines
 
 
 def test_the_reconstruction_split_by_neighbours_adds_up_to_the_runs_reconstruction_error(tiny_dataset, monkeypatch):

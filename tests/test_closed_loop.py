@@ -548,15 +548,12 @@ def test_a_delayed_alarm_raises_the_warned_egos_delay_by_exactly_the_delay():
     assert set(report["summary"]["reactive"]) == {"0.0", "1.0"}
 
 
-def test_several_detectors_in_one_run_give_each_detectors_results_alone():
+def test_several_detectors_in_one_run_give_each_detectors_results_alone(tiny_reports):
     preset = get_preset("tiny")
     slow = CVM()
     slow.threshold_ = 5.0  # another detector's flag: the same drives, another rule
-    both = closed_loop_compare([CVM(), slow], preset, **{**TINY, "behaviours": ("wrong_way", "tailgating")})
-    alone = [
-        closed_loop_compare([d], preset, **{**TINY, "behaviours": ("wrong_way", "tailgating")})[0]
-        for d in (CVM(), slow)
-    ]
+    both = closed_loop_compare([CVM(), slow], preset, **TINY)
+    alone = [tiny_reports[0], closed_loop_compare([slow], preset, **TINY)[0]]  # CVM alone: the fixture's run
     assert json.dumps(both, sort_keys=True) == json.dumps(alone, sort_keys=True)
 
 

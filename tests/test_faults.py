@@ -590,7 +590,7 @@ def test_a_bug_keeps_its_traceback(tmp_path, monkeypatch):
 
 
 # -- 7. plug-ins run with the user's rights, and nothing else from the current folder does ------------
-def test_a_torch_py_in_the_current_folder_is_not_imported(cvm_run, tmp_path):
+def test_a_torch_py_in_the_current_folder_is_not_imported(cvm_run, tmp_path, capsys):
     (tmp_path / "torch.py").write_text("open('PWNED', 'w').write('imported')\nraise ImportError('fake torch')\n")
     (tmp_path / "fault_plugins.py").write_text(textwrap.dedent(PLUGINS))
     entry = tmp_path / "bin" / "saber-sim"  # as the installed console script: its own folder on sys.path
@@ -606,8 +606,9 @@ def test_a_torch_py_in_the_current_folder_is_not_imported(cvm_run, tmp_path):
     )
     assert res.returncode == 0, res.stderr
     assert "## Stress test: fault_fine (fault_plugins:Fine)" in res.stdout and not (tmp_path / "PWNED").exists()
-    usage = subprocess.run([sys.executable, str(entry), "stress", "--help"], capture_output=True, text=True, env=ENV)
-    assert "runs it with your rights" in " ".join(usage.stdout.split())
+    with pytest.raises(SystemExit):
+        main(["stress", "--help"])
+    assert "runs it with your rights" in " ".join(capsys.readouterr().out.split())
 
 
 # -- everywhere: numbers and names where they enter ---------------------------------------------------

@@ -125,8 +125,8 @@ def test_a_rollouts_lane_change_is_human_and_highway_envs_is_not():
 
 def test_lane_changes_of_a_generated_tiny_dataset_begin_through_the_episode(realism):
     shares = {}
-    for version in ("tiny-v2", "tiny-v3"):
-        preset = customise(get_preset(version), train_episodes=60, val_episodes=0, test_normal_episodes=0)
+    for version, episodes in (("tiny-v2", 30), ("tiny-v3", 60)):  # v3 changes lanes less often: more episodes
+        preset = customise(get_preset(version), train_episodes=episodes, val_episodes=0, test_normal_episodes=0)
         train = generate_tables(customise(preset, behaviours=()), seed=0, progress=False)["train"]
         changes = realism.lane_changes(train, preset.dt)
         assert len(changes) >= 15

@@ -72,10 +72,10 @@ def _rollout(wrapper: AnomalyScoreWrapper, steps: int, seed: int = 0, blind: int
 
 
 # -- gymnasium API ------------------------------------------------------------------------
-@pytest.mark.parametrize("env_id", [envs.ENV_ID, "highway-v0"])
-def test_check_env_passes_made_and_unwrapped(env_id):
-    check_env(_wrapped(env_id=env_id))
-    check_env(AnomalyScoreWrapper(gym.make(env_id).unwrapped, SaberVAE(), threshold=1.0))
+@pytest.mark.parametrize("env_id, config", [(envs.ENV_ID, {}), ("highway-v0", {"vehicles_count": 10})])  # 10 of 50
+def test_check_env_passes_made_and_unwrapped(env_id, config):
+    check_env(_wrapped(config, env_id=env_id))
+    check_env(AnomalyScoreWrapper(gym.make(env_id, config=config).unwrapped, SaberVAE(), threshold=1.0))
 
 
 def test_spaces_observations_and_rewards_pass_through():

@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
+from cli_errors import fails
 
 from saber_sim.cli import main
 from saber_sim.data.io import read_meta
@@ -89,11 +90,11 @@ def test_evaluate_trains_scores_and_writes_tables_scores_and_plots(trained, tiny
         assert "cvm" in (out / name).read_text()
 
 
-def test_not_a_checkpoint_and_wrong_dataset_are_clear_errors(tmp_path, tiny_dataset):
+def test_not_a_checkpoint_and_wrong_dataset_are_clear_errors(tmp_path, tiny_dataset, capsys):
     bogus = tmp_path / "checkpoint.pt"
     bogus.write_bytes(b"not a checkpoint")
-    res = _run("evaluate.py", "--data", str(tiny_dataset), "--runs", str(bogus), "--out", str(tmp_path / "e"))
-    assert res.returncode == 2 and "not a saber-sim checkpoint" in res.stderr
+    argv = ["evaluate", "--data", str(tiny_dataset), "--runs", str(bogus), "--out", str(tmp_path / "e")]
+    assert "not a saber-sim checkpoint" in fails(capsys, argv)
     with pytest.raises(ValueError, match="preset_version"):
         check_compatible(
             {"dataset": {"preset_name": "tiny", "preset_version": 1, "dt": 0.2}},
@@ -108,6 +109,6 @@ def test_not_a_checkpoint_and_wrong_dataset_are_clear_errors(tmp_path, tiny_data
         check_compatible({"dataset": meta}, busier, "run")
 
 
-def test_unknown_model_lists_the_choices(tiny_dataset, tmp_path):
-    res = _run("train.py", "--model", "gpt", "--data", str(tiny_dataset), "--out", str(tmp_path / "r"))
-    assert res.returncode == 2 and "saber-vae" in res.stderr
+def test_unknown_model_lists_the_choices(tiny_dataset, tmp_path, capsys):
+    argv = ["train", "--model", "gpt", "--data", str(tiny_dataset), "--out", str(tmp_path / "r")]
+    assert "saber-vae" in fails(capsys, argv)

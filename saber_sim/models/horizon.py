@@ -5,7 +5,8 @@ state of a vehicle at an origin step ``k`` of the window, a ridge regression fit
 driving forecasts its displacement ``c_{k+h} - c_k`` at each horizon ``h`` (:data:`HORIZONS`, in
 steps), in the lane's frame at ``k`` (along the lane, to its left; ``saber_sim.models.lane``), so
 that both carriageways share one model. The state (:func:`origin_features`): the last
-:data:`HISTORY` displacements and the signed offset from the lane's centre in that frame,
+:data:`HISTORY` displacements in that frame (the forward one as a speed: a driver moving against
+the lane is forecast forwards) and the signed offset from the lane's centre,
 whether a lane exists to either side, and the nearest vehicle ahead in the lane (inverse gap
 and closing speed), so that lane keeping, lane changes and following a slower leader are
 normal.
@@ -46,7 +47,9 @@ def origin_features(batch: WindowBatch, history: int = HISTORY) -> np.ndarray:
     past = [
         np.concatenate([np.repeat(X[:, :1], lag, axis=1), X[:, : X.shape[1] - lag]], axis=1) for lag in range(history)
     ]
-    motion = [np.sum(x * axis, axis=-1) for x in past for axis in (along, left)]
+    # forward speed as a magnitude: normal drivers never move backwards along their lane, and a signed one would let
+    # the linear forecast extrapolate a wrong-way driver as well as a normal one
+    motion = [f for x in past for f in (np.abs(np.sum(x * along, axis=-1)), np.sum(x * left, axis=-1))]
     offset = -np.sum(batch.L[..., 0, :].astype(float) * left, axis=-1)
     rel = batch.R.astype(float)  # (B, T, N, N, 2): c^j - c^i
     ahead = np.einsum("btijk,btik->btij", rel, along)
