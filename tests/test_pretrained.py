@@ -27,8 +27,9 @@ REPORT = json.loads((PRETRAINED / "metrics.json").read_text())
 
 
 ENSEMBLE = "saber-vae+lane-residual+cvm"
-MODELS = ("saber-vae", "saber-ae", ENSEMBLE)
-TRAINED = [run for run in RUNS if not run.name.startswith(ENSEMBLE)]  # the ensemble trains no network itself
+FORECASTER = "multi-horizon+cvm"  #: the detector that detects most at 1 false alarm per hour
+MODELS = ("saber-vae", "saber-ae", ENSEMBLE, FORECASTER)
+TRAINED = [run for run in RUNS if run.name.startswith(("saber-vae-", "saber-ae-"))]  # the runs that train a network
 
 
 def test_every_model_and_seed_is_shipped_with_its_recorded_metrics():
@@ -61,6 +62,13 @@ def test_the_shipped_ensembles_network_is_the_shipped_saber_vae_of_its_seed(seed
     assert mine.keys() == shipped.keys() and all(torch.equal(mine[k], shipped[k]) for k in mine)
 
 
+def test_the_forecasters_seeds_are_one_model_as_its_fitting_draws_nothing_at_random():
+    from saber_sim.online.alarms import fingerprint
+
+    runs = [load_detector(PRETRAINED / f"{FORECASTER}-seed{seed}") for seed in range(5)]
+    assert len({fingerprint(run) for run in runs}) == 1
+
+
 @pytest.fixture(scope="module")
 def maad(tmp_path_factory) -> Path:
     """The frozen preset the shipped runs were trained on, regenerated (deterministic)."""
@@ -70,7 +78,7 @@ def maad(tmp_path_factory) -> Path:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("model", ["saber-vae", ENSEMBLE])
+@pytest.mark.parametrize("model", ["saber-vae", ENSEMBLE, FORECASTER])
 def test_a_regenerated_preset_reproduces_a_shipped_runs_test_auroc(maad, model):
     meta = read_meta(maad)
     assert meta["content_hash"] == REPORT["dataset"]["content_hash"]
@@ -131,8 +139,8 @@ ALARMS = sorted(PRETRAINED.glob("*/alarm.json"))
 
 
 def test_the_alarm_rules_ship_beside_their_runs():
-    ensembles = [f"{ENSEMBLE}-seed{s}" for s in range(5)]
-    assert sorted(p.parent.name for p in ALARMS) == sorted(["saber-ae-seed0", "saber-vae-seed0", *ensembles])
+    every_seed = [f"{model}-seed{s}" for model in (ENSEMBLE, FORECASTER) for s in range(5)]
+    assert sorted(p.parent.name for p in ALARMS) == sorted(["saber-ae-seed0", "saber-vae-seed0", *every_seed])
 
 
 @pytest.mark.parametrize("path", ALARMS, ids=lambda p: p.parent.name)
