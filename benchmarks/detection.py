@@ -27,7 +27,7 @@ import numpy as np
 
 from saber_sim.cli import run_reporting_errors
 from saber_sim.data.presets import preset_from_config
-from saber_sim.models.base import Detector
+from saber_sim.models.base import Detector, checkpoint_path
 from saber_sim.online.alarms import AlarmRule
 from saber_sim.online.closed_loop import FALSE_ALARMS_PER_HOUR
 from saber_sim.online.closed_loop.cache import read_records, score_cached, table_files
@@ -73,6 +73,10 @@ def main() -> None:
     )
     print("| model | budget [1/h] | measured [1/h] | detected [%] | mean delay [s] | " + " | ".join(behaviours) + " |")
     print("|---|---|---|---|---|" + "---|" * len(behaviours))
+    # a run by its folder's name (several runs of one model stay apart), an untrained model by its own
+    labels = [checkpoint_path(c).parent.name for c in args.checkpoint] + [
+        d.name for d in detectors[len(args.checkpoint) :]
+    ]
     variants = [(which, False) for which in range(len(detectors))]
     variants += [(which, True) for which in range(len(detectors))] if args.per_regime else []
     for which, per_regime in variants:
@@ -80,7 +84,7 @@ def main() -> None:
         rules = calibrate_rules(setup, which, drives["calibration"], rates, meta["seed"], behaviours, per_regime)
         if args.alarms and per_regime == args.per_regime:
             save_rule(rules[args.alarm_rate], rule_path(args.alarms, which, det), args.alarm_rate)
-        name = det.name + (", per regime" if per_regime else "")
+        name = labels[which] + (", per regime" if per_regime else "")
         for rate, rule in sorted(rules.items()):
             if rule is None:
                 continue

@@ -90,3 +90,23 @@ def test_detection_writes_the_rule_a_closed_loop_run_of_the_same_cache_writes(
     with pytest.raises(UserError, match="alarm-0-cvm.json exists; give another --alarms folder"):
         module.main()
     assert written.read_text() == (out / "alarm.json").read_text()
+
+
+def test_the_horizon_variants_are_runs_of_their_settings_and_a_bad_one_writes_nothing(
+    tiny_dataset, tmp_path, monkeypatch, capsys
+):
+    from saber_sim.runs import load_finished_run
+
+    bench = _load(Path(__file__).parents[1] / "benchmarks" / "horizons.py", monkeypatch)
+    out = tmp_path / "variants"
+    monkeypatch.setattr(
+        "sys.argv", ["horizons.py", "--data", str(tiny_dataset), "--out", str(out), "--variants", "3,6:3"]
+    )
+    bench.main()
+    _, ckpt = load_finished_run(out / "multi-horizon-3-6-history3")
+    assert ckpt["config"]["horizons"] == [3, 6] and ckpt["config"]["history"] == 3 and ckpt["dataset"]["preset"]
+    bad = ["horizons.py", "--data", str(tiny_dataset), "--out", str(tmp_path / "bad"), "--variants", "5,20"]
+    monkeypatch.setattr("sys.argv", bad)
+    with pytest.raises(UserError, match="from 1 to 13 steps"):
+        bench.main()
+    assert not (tmp_path / "bad").exists()
