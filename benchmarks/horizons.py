@@ -1,10 +1,11 @@
 """Multi-horizon variants as run folders, for choosing the forecast horizons on a development stream.
 
-    python benchmarks/horizons.py --data data/maad --out out/horizons --variants 5,10,13 1,3,6,9,13 5,8,11:4
+    python benchmarks/horizons.py --data data/maad --out out/horizons --variants 5,10,13 1,3,6,9,13 5,8,11:4 [--norm]
     python benchmarks/detection.py --cache DEV_CACHE --checkpoint out/horizons/* --rates 1 3 10 --per-regime
 
 Each variant ``H1,H2,...[:HISTORY]`` (horizons and history in steps) is the ``multi-horizon``
-detector with those settings, fitted on ``--data`` as ``train.py`` fits it, written to
+detector with those settings (``--norm``: each horizon's error as its norm over one scale, not
+along and across the lane apart), fitted on ``--data`` as ``train.py`` fits it, written to
 ``OUT/multi-horizon-<variant>/`` with the checkpoint fields of a ``train.py`` run (dataset meta,
 completion), so that every command taking a run takes it.
 """
@@ -37,11 +38,12 @@ def main() -> None:
     ap.add_argument("--data", required=True, type=Path, help="dataset folder (its train and val splits)")
     ap.add_argument("--out", required=True, type=Path, help="folder for the variants' run folders")
     ap.add_argument("--variants", nargs="+", required=True, type=variant, help="H1,H2,...[:HISTORY] each")
+    ap.add_argument("--norm", action="store_true", help="score each horizon's error norm, not its two axes apart")
     args = ap.parse_args()
     splits = None
     for horizons, history in args.variants:
-        name = f"multi-horizon-{'-'.join(map(str, horizons))}-history{history}"
-        det = MultiHorizon(horizons=horizons, history=history)  # refuses a variant that leaves the window first
+        name = f"multi-horizon-{'-'.join(map(str, horizons))}-history{history}" + ("-norm" if args.norm else "")
+        det = MultiHorizon(horizons=horizons, history=history, per_axis=not args.norm)  # refuses a bad variant first
         run = args.out / name
         reference = load_checkpoint(train_run("multi-horizon", args.data, run, progress=False))
         splits = splits or load_splits(args.data)

@@ -104,7 +104,8 @@ def test_the_horizon_variants_are_runs_of_their_settings_and_a_bad_one_writes_no
     )
     bench.main()
     _, ckpt = load_finished_run(out / "multi-horizon-3-6-history3")
-    assert ckpt["config"]["horizons"] == [3, 6] and ckpt["config"]["history"] == 3 and ckpt["dataset"]["preset"]
+    assert ckpt["config"]["horizons"] == [3, 6] and ckpt["config"]["history"] == 3 and ckpt["config"]["per_axis"]
+    assert ckpt["dataset"]["preset"] and ckpt["complete"]
     bad = ["horizons.py", "--data", str(tiny_dataset), "--out", str(tmp_path / "bad"), "--variants", "5,20"]
     monkeypatch.setattr("sys.argv", bad)
     with pytest.raises(UserError, match="from 1 to 13 steps"):

@@ -48,19 +48,26 @@ def test_a_drift_stands_out_from_normal_driving_in_forecasts_seconds_ahead_not_o
     frames = frame_tensors(tables["test"], preset.dt)
     starts = window_starts(frames, det.window)
     batch = gather(frames, starts, det.window, det.radius)
-    errors = det.forecast_errors(batch)[:, :, -1]  # (H, B, N): the online step of every window
+    errors = np.linalg.norm(det.forecast_residuals(batch)[:, :, -1], axis=-1)  # (H, B, N): every window's online step
     label = frames.label[starts + det.window - 1]
     drifting, normal = label == 1, label == 0
     ratio = [np.median(e[drifting & np.isfinite(e)]) / np.median(e[normal & np.isfinite(e)]) for e in errors]
     assert ratio[0] < 2 and max(ratio[2:]) > 4  # a one-step forecast hardly sees the drift; one seconds ahead does
 
 
-def test_it_saves_loads_and_scores_as_before(drifts, tmp_path):
-    preset, tables, det = drifts
+@pytest.mark.parametrize("per_axis", [True, False])
+def test_it_saves_loads_and_scores_as_before(drifts, tmp_path, per_axis):
+    preset, tables, fitted = drifts
+    det = (
+        fitted
+        if per_axis
+        else MultiHorizon(per_axis=False).fit(*(frame_tensors(tables[k], preset.dt) for k in ("train", "val")))
+    )
     test = frame_tensors(tables["test"], preset.dt)
     det.save(tmp_path / "mh.pt")
     again = load_detector(tmp_path / "mh.pt")
-    assert isinstance(again, MultiHorizon) and again.horizons == det.horizons and again.threshold_ == det.threshold_
+    assert isinstance(again, MultiHorizon) and (again.horizons, again.per_axis) == (det.horizons, per_axis)
+    assert again.threshold_ == det.threshold_ and again.scales.shape == ((5, 2) if per_axis else (5,))
     np.testing.assert_array_equal(det.causal_vehicle_scores(test), again.causal_vehicle_scores(test))
 
 
@@ -112,3 +119,12 @@ def test_episodes_shorter_than_the_window_are_a_clear_error(drifts):
     short = tables["train"][tables["train"]["t"] < 10]
     with pytest.raises(UserError, match="no training windows of 15 steps"):
         MultiHorizon().fit(frame_tensors(short, preset.dt))
+
+
+def test_a_checkpoint_whose_scales_do_not_fit_its_scoring_is_refused(drifts):
+    from saber_sim.models import detector_from_checkpoint
+
+    ckpt = drifts[2].checkpoint()
+    ckpt["config"]["per_axis"] = False  # its scales are two a horizon, along and across the lane
+    with pytest.raises(UserError, match=r"does not rebuild it .*scales of shape \(5, 2\)"):
+        detector_from_checkpoint(ckpt)

@@ -12,9 +12,11 @@ and closing speed), so that lane keeping, lane changes and following a slower le
 normal.
 
 A step ``j`` of a window is scored by the forecasts made ``h`` steps before it, inside the window:
-each horizon's error [m] over its :data:`QUANTILE` on normal training forecasts, the largest of
-them (NaN where no horizon fits before ``j``). The step that ends a window (the online score)
-is forecast from every horizon, only from frames up to it.
+each horizon's error [m] along and across the lane, each over its :data:`QUANTILE` on normal
+training forecasts, the largest of them (NaN where no horizon fits before ``j``); normal errors
+across the lane are about half those along it, so a drift sideways counts in its own unit
+(``per_axis=False``: the error's norm over one scale a horizon). The step that ends a window
+(the online score) is forecast from every horizon, only from frames up to it.
 """
 
 from __future__ import annotations
@@ -88,14 +90,17 @@ class MultiHorizon(Detector):
         batch_size: int = 256,
         horizons: Sequence[int] = HORIZONS,
         history: int = HISTORY,
+        per_axis: bool = True,
     ) -> None:
         super().__init__(window, radius, batch_size)
         self.horizons = check_horizons(horizons, history, window)
         self.history = history
+        self.per_axis = bool(per_axis)
         self.mean: np.ndarray | None = None  # (F,) feature standardisation
         self.std: np.ndarray | None = None
         self.weights: np.ndarray | None = None  # (H, F + 1, 2) ridge weights per horizon, the last row the bias
-        self.scales: np.ndarray | None = None  # (H,) [m] the normal forecast errors' QUANTILE
+        #: [m] the normal forecast errors' QUANTILE: (H, 2) along and across the lane, or (H,) of their norm
+        self.scales: np.ndarray | None = None
 
     # -- fitting ----------------------------------------------------------------------------
     def _fit(self, train: FrameTensors, val: FrameTensors | None, **options: Any) -> None:
@@ -117,8 +122,12 @@ class MultiHorizon(Detector):
             penalty = RIDGE * len(A) * np.diag(np.r_[np.ones(A.shape[1] - 1), 0.0])
             w = np.linalg.solve(A.T @ A + penalty, A.T @ target)
             weights.append(w)
-            scales.append(max(float(np.quantile(np.linalg.norm(A @ w - target, axis=-1), QUANTILE)), 1e-6))
+            scales.append(np.maximum(np.quantile(self._distance(A @ w - target), QUANTILE, axis=0), 1e-6))
         self.weights, self.scales = np.stack(weights), np.asarray(scales)
+
+    def _distance(self, residual: np.ndarray) -> np.ndarray:
+        """What a residual ``(..., 2)`` [m] is scaled as: its size along and across the lane, or its norm."""
+        return np.abs(residual) if self.per_axis else np.linalg.norm(residual, axis=-1)
 
     def _pairs(self, batch: WindowBatch, features: np.ndarray, h: int) -> tuple[np.ndarray, np.ndarray]:
         """``(features, displacement h steps ahead)`` of every origin in the windows with a full state."""
@@ -134,28 +143,35 @@ class MultiHorizon(Detector):
         return np.concatenate([f, np.ones(f.shape[:-1] + (1,))], axis=-1)
 
     # -- scoring ----------------------------------------------------------------------------
-    def forecast_errors(self, batch: WindowBatch) -> np.ndarray:
-        """``(H, B, T, N)`` [m]: at step ``j``, the error of the forecast made ``h`` steps before (NaN where
-        the origin lies before the window's first full state)."""
+    def forecast_residuals(self, batch: WindowBatch) -> np.ndarray:
+        """``(H, B, T, N, 2)`` [m]: at step ``j``, the displacement since ``j - h`` less the forecast made there, along
+        and across the lane (NaN where the origin lies before the window's first full state)."""
         if self.weights is None:
             raise RuntimeError(f"{self.name}: fit it on normal frames first")
         f = self._design(origin_features(batch, self.history))
         B, T, N = f.shape[:3]
-        out = np.full((len(self.horizons), B, T, N), np.nan)
+        out = np.full((len(self.horizons), B, T, N, 2), np.nan)
         for i, h in enumerate(self.horizons):
-            origin = slice(self.history - 1, T - h)
-            guess = f[:, origin] @ self.weights[i]
-            truth = displacement_ahead(batch, h)[:, self.history - 1 :]
-            out[i, :, self.history - 1 + h :] = np.linalg.norm(guess - truth, axis=-1)
-        return np.where(batch.vehicle_mask[None, :, None, :], out, np.nan)
+            guess = f[:, self.history - 1 : T - h] @ self.weights[i]
+            out[i, :, self.history - 1 + h :] = displacement_ahead(batch, h)[:, self.history - 1 :] - guess
+        return np.where(batch.vehicle_mask[None, :, None, :, None], out, np.nan)
 
     def window_errors(self, batch: WindowBatch) -> np.ndarray:
-        errors = self.forecast_errors(batch) / self.scales[:, None, None, None]
+        residuals = self.forecast_residuals(batch)
+        scales = self.scales.reshape(len(self.horizons), 1, 1, 1, -1)
+        errors = self._distance(residuals) / (scales if self.per_axis else scales[..., 0])
+        if self.per_axis:
+            errors = np.max(errors, axis=-1)  # NaN stays NaN: both axes are missing together
         return np.where(np.isnan(errors).all(axis=0), np.nan, np.nanmax(np.nan_to_num(errors, nan=-np.inf), axis=0))
 
     # -- persistence ------------------------------------------------------------------------
     def config_dict(self) -> dict[str, Any]:
-        return {**super().config_dict(), "horizons": list(self.horizons), "history": self.history}
+        return {
+            **super().config_dict(),
+            "horizons": list(self.horizons),
+            "history": self.history,
+            "per_axis": self.per_axis,
+        }
 
     def state(self) -> dict[str, Any]:
         names = ("mean", "std", "weights", "scales")
@@ -164,6 +180,9 @@ class MultiHorizon(Detector):
     def load_state(self, state: dict[str, Any]) -> None:
         for key in ("mean", "std", "weights", "scales"):
             setattr(self, key, None if state[key] is None else np.asarray(state[key], float))
+        expected = (len(self.horizons), 2) if self.per_axis else (len(self.horizons),)
+        if self.scales is not None and self.scales.shape != expected:
+            raise ValueError(f"scales of shape {self.scales.shape} for a per_axis={self.per_axis} model ({expected})")
 
 
 def check_horizons(horizons: Sequence[int], history: int, window: int) -> tuple[int, ...]:
