@@ -1,4 +1,5 @@
-"""Shared fixtures: one torch thread, a small preset, a tiny generated dataset per session, an interrupted fit."""
+"""Shared fixtures: one torch thread, a small preset, spreading rollouts, a tiny generated dataset per session, an
+interrupted fit."""
 
 from __future__ import annotations
 
@@ -8,7 +9,7 @@ pin_numpy_kernels()  # the suite is an entry point: numpy's AVX-512 kernels off 
 
 import pytest  # noqa: E402
 
-from saber_sim.data.generator import generate  # noqa: E402
+from saber_sim.data.generator import generate, generate_tables  # noqa: E402
 from saber_sim.data.presets import customise, get_preset  # noqa: E402
 
 
@@ -33,6 +34,21 @@ def small_preset():
         test_normal_episodes=1,
         behaviours=("wrong_way", "tailgating", "skidding"),
     )
+
+
+@pytest.fixture(scope="session")
+def spreading_rollouts():
+    """``(preset, tables)``: a few normal episodes of ``tiny`` and severe right-spreading ones, generated."""
+    preset = customise(
+        get_preset("tiny"),
+        train_episodes=6,
+        val_episodes=2,
+        test_normal_episodes=2,
+        test_per_class=2,
+        behaviours=("right_spreading",),
+        intensity=(0.9, 1.0),
+    )
+    return preset, generate_tables(preset, 0)
 
 
 #: CLI flags that size a closed-loop run to seconds: a loose budget calibrated on a minute of driving

@@ -6,32 +6,18 @@ import json
 
 import numpy as np
 import pytest
+from live_scores import assert_live_scores_equal_offline
 
-from saber_sim.data.generator import generate_tables
-from saber_sim.data.presets import customise, get_preset
 from saber_sim.features import frame_tensors, gather, window_starts
 from saber_sim.models import detector_from_checkpoint, load_detector, new_detector
 from saber_sim.models.ensemble import Ensemble
 from saber_sim.models.lane import LaneResidual, lane_frame
-from saber_sim.online import AnomalyScoreWrapper
 from saber_sim.online.alarms import AlarmRule, alarm_state, calibrate, cusum
-from saber_sim.online.closed_loop.drive import Setup
-from saber_sim.scoring import score_table
 
 
 @pytest.fixture(scope="module")
-def rollouts():
-    """A few normal episodes and right-spreading ones (severe), generated."""
-    preset = customise(
-        get_preset("tiny"),
-        train_episodes=4,
-        val_episodes=2,
-        test_normal_episodes=1,
-        test_per_class=2,
-        behaviours=("right_spreading",),
-        intensity=(0.9, 1.0),
-    )
-    return preset, generate_tables(preset, 0)
+def rollouts(spreading_rollouts):
+    return spreading_rollouts
 
 
 def _residuals(table, dt):
@@ -77,27 +63,7 @@ def test_lane_residual_and_an_ensemble_save_load_and_score_as_before(rollouts, t
 def test_an_ensembles_live_scores_equal_its_causal_offline_scores(rollouts):
     preset, tables = rollouts
     train, val = (frame_tensors(tables[k], preset.dt) for k in ("train", "val"))
-    ensemble = new_detector("lane-residual+cvm").fit(train, val)
-    setup = Setup(preset, (ensemble,), background_vehicles=1)
-    from envs.divided_highway import DividedHighwayEnv
-    from policies.ego import PassiveEgo
-    from saber_sim.online.closed_loop.drive import drive, recorder_of
-    from saber_sim.online.closed_loop.episodes import plan
-    from saber_sim.online.closed_loop.warnings import Unwarned
-
-    ep = plan(preset, ["right_spreading"], 1, 0.0, 0, "anomaly")[0]
-    drv = drive(
-        DividedHighwayEnv(config=setup.env_config(PassiveEgo())), PassiveEgo(), ep, Unwarned(), recorder_of(setup)
-    )
-    _, offline = score_table(ensemble, drv.table, preset.dt, causal=True)
-    wrapper = AnomalyScoreWrapper(
-        DividedHighwayEnv(config=setup.env_config(PassiveEgo())), ensemble, block=preset.block, score_ego=False
-    )
-    _, info = wrapper.reset(seed=ep.env_seed, options={"config": ep.env_config()})
-    for t in range(drv.steps - 1):
-        expected = offline[(offline["t"] == t) & offline["score"].notna() & (offline["vehicle_id"] != drv.ego_id)]
-        assert info["vehicle_scores"] == pytest.approx(dict(zip(expected["vehicle_id"], expected["score"])))
-        info = wrapper.step(PassiveEgo().act(wrapper))[4]
+    assert assert_live_scores_equal_offline(new_detector("lane-residual+cvm").fit(train, val), preset) > 0
 
 
 def _streams(rng, n: int, steps: int, lateral_scale: float) -> tuple[np.ndarray, np.ndarray]:

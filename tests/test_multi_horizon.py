@@ -4,30 +4,18 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from live_scores import assert_live_scores_equal_offline
 
-from saber_sim.data.generator import generate_tables
-from saber_sim.data.presets import customise, get_preset
 from saber_sim.features import frame_tensors, gather, window_starts
 from saber_sim.models import load_detector, new_detector
 from saber_sim.models.horizon import MultiHorizon
-from saber_sim.online import AnomalyScoreWrapper
-from saber_sim.scoring import score_table
 from saber_sim.util.errors import UserError
 
 
 @pytest.fixture(scope="module")
-def drifts():
-    """Normal episodes and severe right-spreading ones, generated, and a multi-horizon model fitted on them."""
-    preset = customise(
-        get_preset("tiny"),
-        train_episodes=6,
-        val_episodes=2,
-        test_normal_episodes=2,
-        test_per_class=2,
-        behaviours=("right_spreading",),
-        intensity=(0.9, 1.0),
-    )
-    tables = generate_tables(preset, 0)
+def drifts(spreading_rollouts):
+    """The spreading rollouts and a multi-horizon model fitted on their normal episodes."""
+    preset, tables = spreading_rollouts
     train, val = (frame_tensors(tables[k], preset.dt) for k in ("train", "val"))
     return preset, tables, new_detector("multi-horizon").fit(train, val)
 
@@ -72,30 +60,8 @@ def test_it_saves_loads_and_scores_as_before(drifts, tmp_path, per_axis):
 
 
 def test_the_wrappers_live_scores_equal_the_causal_offline_scores(drifts):
-    from envs.divided_highway import DividedHighwayEnv
-    from policies.ego import PassiveEgo
-    from saber_sim.online.closed_loop.drive import Setup, drive, recorder_of
-    from saber_sim.online.closed_loop.episodes import plan
-    from saber_sim.online.closed_loop.warnings import Unwarned
-
     preset, _, det = drifts
-    setup = Setup(preset, (det,), background_vehicles=1)
-    ep = plan(preset, ["right_spreading"], 1, 0.0, 0, "anomaly")[0]
-    drv = drive(
-        DividedHighwayEnv(config=setup.env_config(PassiveEgo())), PassiveEgo(), ep, Unwarned(), recorder_of(setup)
-    )
-    _, offline = score_table(det, drv.table, preset.dt, causal=True)
-    wrapper = AnomalyScoreWrapper(
-        DividedHighwayEnv(config=setup.env_config(PassiveEgo())), det, block=preset.block, score_ego=False
-    )
-    _, info = wrapper.reset(seed=ep.env_seed, options={"config": ep.env_config()})
-    scored = 0
-    for t in range(drv.steps - 1):
-        expected = offline[(offline["t"] == t) & offline["score"].notna() & (offline["vehicle_id"] != drv.ego_id)]
-        assert info["vehicle_scores"] == pytest.approx(dict(zip(expected["vehicle_id"], expected["score"])))
-        scored += len(expected)
-        info = wrapper.step(PassiveEgo().act(wrapper))[4]
-    assert scored > 0
+    assert assert_live_scores_equal_offline(det, preset) > 0
 
 
 @pytest.mark.parametrize(

@@ -41,10 +41,13 @@ MIN_GAP = 2.0  # [m] gaps below this count as this (the inverse gap stays bounde
 FIT_STRIDE = 5  # [steps] between the training windows' starts: forecasts overlap less, fitting stays fast
 
 
-def origin_features(batch: WindowBatch, history: int = HISTORY) -> np.ndarray:
-    """The forecast state ``(B, T, N, F)`` of every vehicle step (see the module docstring); steps before
-    ``history - 1`` repeat the first displacement."""
-    along, left = lane_axes(batch)
+Axes = tuple[np.ndarray, np.ndarray]  #: ``(along, left)`` of :func:`saber_sim.models.lane.lane_axes`
+
+
+def origin_features(batch: WindowBatch, axes: Axes, history: int = HISTORY) -> np.ndarray:
+    """The forecast state ``(B, T, N, F)`` of every vehicle step (see the module docstring), ``axes`` the batch's
+    lane axes; steps before ``history - 1`` repeat the first displacement."""
+    along, left = axes
     X = batch.X.astype(float)
     past = [
         np.concatenate([np.repeat(X[:, :1], lag, axis=1), X[:, : X.shape[1] - lag]], axis=1) for lag in range(history)
@@ -60,17 +63,18 @@ def origin_features(batch: WindowBatch, history: int = HISTORY) -> np.ndarray:
     in_lane = batch.R_mask & ~np.eye(n, dtype=bool) & (ahead > 0) & (np.abs(lateral) < SAME_LANE)
     gap = np.where(in_lane, ahead, np.inf)
     leader = np.argmin(gap, axis=-1)  # (B, T, N)
-    has_leader = np.isfinite(np.min(gap, axis=-1))
-    inverse_gap = np.where(has_leader, 1.0 / np.maximum(np.min(gap, axis=-1), MIN_GAP), 0.0)
+    nearest = np.take_along_axis(gap, leader[..., None], axis=-1)[..., 0]
+    has_leader = np.isfinite(nearest)
+    inverse_gap = np.where(has_leader, 1.0 / np.maximum(nearest, MIN_GAP), 0.0)
     leader_step = np.take_along_axis(X, leader[..., None], axis=2)  # (B, T, N, 2)
     closing = np.where(has_leader, np.sum((X - leader_step) * along, axis=-1), 0.0)
     sides = [batch.L_mask[..., 1].astype(float), batch.L_mask[..., 2].astype(float)]
     return np.stack([*motion, offset, *sides, inverse_gap, closing, closing * inverse_gap], axis=-1)
 
 
-def displacement_ahead(batch: WindowBatch, h: int) -> np.ndarray:
+def displacement_ahead(batch: WindowBatch, axes: Axes, h: int) -> np.ndarray:
     """``(B, T - h, N, 2)``: ``c_{k+h} - c_k`` of every origin ``k`` in the lane's frame at ``k`` (along, left)."""
-    along, left = lane_axes(batch)
+    along, left = axes
     d = (batch.C[:, h:] - batch.C[:, :-h]).astype(float)
     return np.stack([np.sum(d * along[:, :-h], axis=-1), np.sum(d * left[:, :-h], axis=-1)], axis=-1)
 
@@ -110,9 +114,10 @@ class MultiHorizon(Detector):
         pairs: list[list[tuple[np.ndarray, np.ndarray]]] = [[] for _ in self.horizons]
         for i in range(0, len(starts), self.eval_batch_size):
             batch = gather(train, starts[i : i + self.eval_batch_size], self.window, self.radius)
-            features = origin_features(batch, self.history)
+            axes = lane_axes(batch)
+            features = origin_features(batch, axes, self.history)
             for h, out in zip(self.horizons, pairs):
-                out.append(self._pairs(batch, features, h))
+                out.append(self._pairs(batch, axes, features, h))
         stacked = [(np.concatenate([f for f, _ in p]), np.concatenate([y for _, y in p])) for p in pairs]
         first = stacked[0][0]
         self.mean, self.std = first.mean(axis=0), np.maximum(first.std(axis=0), 1e-6)
@@ -129,11 +134,11 @@ class MultiHorizon(Detector):
         """What a residual ``(..., 2)`` [m] is scaled as: its size along and across the lane, or its norm."""
         return np.abs(residual) if self.per_axis else np.linalg.norm(residual, axis=-1)
 
-    def _pairs(self, batch: WindowBatch, features: np.ndarray, h: int) -> tuple[np.ndarray, np.ndarray]:
+    def _pairs(self, batch: WindowBatch, axes: Axes, features: np.ndarray, h: int) -> tuple[np.ndarray, np.ndarray]:
         """``(features, displacement h steps ahead)`` of every origin in the windows with a full state."""
         first = self.history - 1
         f = features[:, first : features.shape[1] - h]
-        y = displacement_ahead(batch, h)[:, first:]
+        y = displacement_ahead(batch, axes, h)[:, first:]
         keep = np.broadcast_to(batch.vehicle_mask[:, None, :], f.shape[:3])
         return f[keep], y[keep]
 
@@ -148,12 +153,13 @@ class MultiHorizon(Detector):
         and across the lane (NaN where the origin lies before the window's first full state)."""
         if self.weights is None:
             raise RuntimeError(f"{self.name}: fit it on normal frames first")
-        f = self._design(origin_features(batch, self.history))
+        axes = lane_axes(batch)
+        f = self._design(origin_features(batch, axes, self.history))
         B, T, N = f.shape[:3]
         out = np.full((len(self.horizons), B, T, N, 2), np.nan)
         for i, h in enumerate(self.horizons):
             guess = f[:, self.history - 1 : T - h] @ self.weights[i]
-            out[i, :, self.history - 1 + h :] = displacement_ahead(batch, h)[:, self.history - 1 :] - guess
+            out[i, :, self.history - 1 + h :] = displacement_ahead(batch, axes, h)[:, self.history - 1 :] - guess
         return np.where(batch.vehicle_mask[None, :, None, :, None], out, np.nan)
 
     def window_errors(self, batch: WindowBatch) -> np.ndarray:
