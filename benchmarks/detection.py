@@ -14,6 +14,7 @@ its cost, for choosing scores and rules on a development stream (give the cache 
 ``--seed`` than the one the figures are reported on). ``--alarms OUT`` writes every detector's rule
 at ``--alarm-rate`` (per regime with ``--per-regime``) as ``OUT/alarm-<i>-<model>.json``: the rule
 a closed-loop run of the same cache writes, for the wrapper or ``closed-loop --alarm``.
+A cache recorded by other simulation code is scored as recorded, with a warning.
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ from saber_sim.data.presets import preset_from_config
 from saber_sim.models.base import Detector, checkpoint_path
 from saber_sim.online.alarms import AlarmRule
 from saber_sim.online.closed_loop import FALSE_ALARMS_PER_HOUR
-from saber_sim.online.closed_loop.cache import read_records, score_cached, table_files
+from saber_sim.online.closed_loop.cache import code_fingerprint, read_records, score_cached, table_files
 from saber_sim.online.closed_loop.drive import Setup
 from saber_sim.online.closed_loop.measures import alarms_raised, calibrate_rules, detections, hours_of
 from saber_sim.runs import detectors_and_preset
@@ -51,6 +52,12 @@ def main() -> None:
     rates = sorted({*args.rates, args.alarm_rate} if args.alarms else set(args.rates))
     cache = Path(args.cache)
     meta = json.loads((cache / "meta.json").read_text())
+    if meta.get("code") != code_fingerprint():
+        print(
+            f"detection.py: warning: {cache} was recorded by other simulation code; its drives are scored as "
+            "recorded (`saber-sim closed-loop --cache` into a new folder records them with this code)",
+            file=sys.stderr,
+        )
     # untrained models alone are compared on the cache's preset
     cached = None if args.checkpoint else preset_from_config(meta["preset"]).id
     detectors, preset = detectors_and_preset(args.checkpoint, args.model, cached)

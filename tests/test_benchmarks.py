@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib.util
+import json
 import runpy
 import sys
 from pathlib import Path
@@ -84,12 +85,19 @@ def test_detection_writes_the_rule_a_closed_loop_run_of_the_same_cache_writes(
     argv = ["detection.py", "--cache", str(cache), "--model", "cvm", "--rates", "600", "--workers", "1"]
     monkeypatch.setattr("sys.argv", [*argv, "--alarms", str(tmp_path / "rules"), "--alarm-rate", "600"])
     module.main()
-    assert "| cvm | 600 |" in capsys.readouterr().out
+    printed = capsys.readouterr()
+    assert "| cvm | 600 |" in printed.out and "warning" not in printed.err
     written = tmp_path / "rules" / "alarm-0-cvm.json"
     assert written.read_text() == (out / "alarm.json").read_text()
     with pytest.raises(UserError, match="alarm-0-cvm.json exists; give another --alarms folder"):
         module.main()
     assert written.read_text() == (out / "alarm.json").read_text()
+    meta = json.loads((cache / "meta.json").read_text())
+    (cache / "meta.json").write_text(json.dumps({**meta, "code": "0" * 64}))  # recorded by other simulation code
+    monkeypatch.setattr("sys.argv", argv)
+    module.main()
+    printed = capsys.readouterr()
+    assert "| cvm | 600 |" in printed.out and "was recorded by other simulation code" in printed.err
 
 
 def test_the_horizon_variants_are_runs_of_their_settings_and_a_bad_one_writes_nothing(
