@@ -163,9 +163,9 @@ class MultiHorizon(Detector):
         return np.where(batch.vehicle_mask[None, :, None, :, None], out, np.nan)
 
     def window_errors(self, batch: WindowBatch) -> np.ndarray:
-        residuals = self.forecast_residuals(batch)
-        scales = self.scales.reshape(len(self.horizons), 1, 1, 1, -1)
-        errors = self._distance(residuals) / (scales if self.per_axis else scales[..., 0])
+        errors = self._distance(self.forecast_residuals(batch)) / self.scales.reshape(
+            (len(self.horizons), 1, 1, 1) + self.scales.shape[1:]
+        )
         if self.per_axis:
             errors = np.max(errors, axis=-1)  # NaN stays NaN: both axes are missing together
         return np.where(np.isnan(errors).all(axis=0), np.nan, np.nanmax(np.nan_to_num(errors, nan=-np.inf), axis=0))
