@@ -1,11 +1,13 @@
 """Multi-horizon variants as run folders, for choosing the forecast horizons on a development stream.
 
-    python benchmarks/horizons.py --data data/maad --out out/horizons --variants 5,10,13 1,3,6,9,13 5,8,11:4 [--norm]
+    python benchmarks/horizons.py --data data/maad --out out/horizons --variants 5,10,13 1,3,6,9,13 5,8,11:4
+                                  [--norm | --across-weight W [W ...]]
     python benchmarks/detection.py --cache DEV_CACHE --checkpoint out/horizons/* --rates 1 3 10 --per-regime
 
 Each variant ``H1,H2,...[:HISTORY]`` (horizons and history in steps) is the ``multi-horizon``
 detector with those settings (``--norm``: each horizon's error as its norm over one scale, not
-along and across the lane apart), fitted on ``--data`` as ``train.py`` fits it, written to
+along and across the lane apart; ``--across-weight``: one variant per weight of the across-lane
+error), fitted on ``--data`` as ``train.py`` fits it, written to
 ``OUT/multi-horizon-<variant>/`` with the checkpoint fields of a ``train.py`` run (dataset meta,
 completion), so that every command taking a run takes it.
 """
@@ -13,6 +15,7 @@ completion), so that every command taking a run takes it.
 from __future__ import annotations
 
 import argparse
+import itertools
 import sys
 from pathlib import Path
 
@@ -38,12 +41,18 @@ def main() -> None:
     ap.add_argument("--data", required=True, type=Path, help="dataset folder (its train and val splits)")
     ap.add_argument("--out", required=True, type=Path, help="folder for the variants' run folders")
     ap.add_argument("--variants", nargs="+", required=True, type=variant, help="H1,H2,...[:HISTORY] each")
-    ap.add_argument("--norm", action="store_true", help="score each horizon's error norm, not its two axes apart")
+    scaling = ap.add_mutually_exclusive_group()
+    scaling.add_argument("--norm", action="store_true", help="score each horizon's error norm, not its two axes apart")
+    scaling.add_argument(
+        "--across-weight", type=float, nargs="+", help="weights of the across-lane error, each a variant"
+    )
     args = ap.parse_args()
     splits = None
-    for horizons, history in args.variants:
+    for (horizons, history), weight in itertools.product(args.variants, args.across_weight or [None]):
         name = f"multi-horizon-{'-'.join(map(str, horizons))}-history{history}" + ("-norm" if args.norm else "")
-        det = MultiHorizon(horizons=horizons, history=history, per_axis=not args.norm)  # refuses a bad variant first
+        name += "" if weight is None else f"-across{weight:g}"
+        # refuses a bad variant before fitting any
+        det = MultiHorizon(horizons=horizons, history=history, per_axis=not args.norm, across_weight=weight)
         run = args.out / name
         reference = load_checkpoint(train_run("multi-horizon", args.data, run, progress=False))
         splits = splits or load_splits(args.data)

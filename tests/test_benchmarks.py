@@ -108,12 +108,26 @@ def test_the_horizon_variants_are_runs_of_their_settings_and_a_bad_one_writes_no
     bench = _load(Path(__file__).parents[1] / "benchmarks" / "horizons.py", monkeypatch)
     out = tmp_path / "variants"
     monkeypatch.setattr(
-        "sys.argv", ["horizons.py", "--data", str(tiny_dataset), "--out", str(out), "--variants", "3,6:3"]
+        "sys.argv",
+        [
+            "horizons.py",
+            "--data",
+            str(tiny_dataset),
+            "--out",
+            str(out),
+            "--variants",
+            "3,6:3",
+            "--across-weight",
+            "1",
+            "2",
+        ],
     )
     bench.main()
-    _, ckpt = load_finished_run(out / "multi-horizon-3-6-history3")
-    assert ckpt["config"]["horizons"] == [3, 6] and ckpt["config"]["history"] == 3 and ckpt["config"]["per_axis"]
-    assert ckpt["dataset"]["preset"] and ckpt["complete"]
+    for weight in (1, 2):
+        _, ckpt = load_finished_run(out / f"multi-horizon-3-6-history3-across{weight}")
+        config = ckpt["config"]
+        assert config["horizons"] == [3, 6] and config["history"] == 3 and config["per_axis"]
+        assert config["across_weight"] == weight and ckpt["dataset"]["preset"] and ckpt["complete"]
     bad = ["horizons.py", "--data", str(tiny_dataset), "--out", str(tmp_path / "bad"), "--variants", "5,20"]
     monkeypatch.setattr("sys.argv", bad)
     with pytest.raises(UserError, match="from 1 to 13 steps"):

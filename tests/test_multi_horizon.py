@@ -59,6 +59,27 @@ def test_it_saves_loads_and_scores_as_before(drifts, tmp_path, per_axis):
     np.testing.assert_array_equal(det.causal_vehicle_scores(test), again.causal_vehicle_scores(test))
 
 
+def test_the_across_lane_weight_multiplies_the_across_lane_error_alone(drifts):
+    preset, tables, det = drifts
+    frames = frame_tensors(tables["test"], preset.dt)
+    batch = gather(frames, window_starts(frames, det.window)[:64], det.window, det.radius)
+    unit = np.abs(det.forecast_residuals(batch)) / det.scales[:, None, None, None, :]  # (H, B, T, N, 2)
+    for weight in (1.0, 3.0):
+        weighted = MultiHorizon.from_config({**det.config_dict(), "across_weight": weight})
+        weighted.load_state(det.state())
+        expected = np.nanmax(np.maximum(unit[..., 0], weight * unit[..., 1]), axis=0)
+        np.testing.assert_allclose(weighted.window_errors(batch), expected)
+    assert det.across_weight == 1.5  # the default
+
+
+def test_a_checkpoint_from_before_the_across_lane_weight_scores_both_axes_at_their_unit(drifts):
+    from saber_sim.models import detector_from_checkpoint
+
+    ckpt = drifts[2].checkpoint()
+    del ckpt["config"]["across_weight"]
+    assert detector_from_checkpoint(ckpt).across_weight == 1.0
+
+
 def test_the_wrappers_live_scores_equal_the_causal_offline_scores(drifts):
     preset, _, det = drifts
     assert assert_live_scores_equal_offline(det, preset) > 0
@@ -73,6 +94,10 @@ def test_the_wrappers_live_scores_equal_the_causal_offline_scores(drifts):
         ({"horizons": (5, 5)}, "distinct"),
         ({"history": 0}, "history must be an integer from 1 to 14"),
         ({"history": 15}, "history must be an integer from 1 to 14"),
+        ({"across_weight": 0.0}, "across_weight must be a finite number > 0"),
+        ({"across_weight": float("nan")}, "across_weight must be a finite number > 0"),
+        ({"across_weight": "2"}, "across_weight must be a finite number > 0"),
+        ({"across_weight": 2.0, "per_axis": False}, "needs per-axis scales"),
     ],
 )
 def test_a_horizon_beyond_the_window_is_a_one_line_error(options, message):
@@ -91,6 +116,6 @@ def test_a_checkpoint_whose_scales_do_not_fit_its_scoring_is_refused(drifts):
     from saber_sim.models import detector_from_checkpoint
 
     ckpt = drifts[2].checkpoint()
-    ckpt["config"]["per_axis"] = False  # its scales are two a horizon, along and across the lane
+    ckpt["config"].update(per_axis=False, across_weight=1.0)  # its scales are two a horizon, along and across
     with pytest.raises(UserError, match=r"does not rebuild it .*scales of shape \(5, 2\)"):
         detector_from_checkpoint(ckpt)

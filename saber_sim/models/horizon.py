@@ -17,6 +17,11 @@ training forecasts, the largest of them (NaN where no horizon fits before ``j``)
 across the lane are about half those along it, so a drift sideways counts in its own unit
 (``per_axis=False``: the error's norm over one scale a horizon). The step that ends a window
 (the online score) is forecast from every horizon, only from frames up to it.
+
+Across the lane a unit counts :data:`ACROSS_WEIGHT` times one along it. Under a per-vehicle
+CUSUM the two units do not weigh alike: normal errors along the lane persist for seconds (a
+slowdown), across it they pass within about a second (a lane change's onset), so at one unit each
+the along errors set the alarm threshold and a slow sideways drift stays under it.
 """
 
 from __future__ import annotations
@@ -38,6 +43,9 @@ QUANTILE = 0.99  #: of normal forecast errors at a horizon: that horizon's unit
 RIDGE = 1e-3  #: ridge penalty on the standardised features
 SAME_LANE = 2.0  # [m] a vehicle within this lateral distance, ahead, is in the lane
 MIN_GAP = 2.0  # [m] gaps below this count as this (the inverse gap stays bounded)
+#: across-lane errors over their unit count this many times along-lane ones (per-axis scales), chosen on a
+#: development stream: with 1 the along-lane tail sets a CUSUM's threshold (see the module docstring)
+ACROSS_WEIGHT = 1.5
 FIT_STRIDE = 5  # [steps] between the training windows' starts: forecasts overlap less, fitting stays fast
 
 
@@ -82,7 +90,8 @@ def displacement_ahead(batch: WindowBatch, axes: Axes, h: int) -> np.ndarray:
 class MultiHorizon(Detector):
     """The multi-horizon forecaster (see the module docstring); ridge regressions fitted on normal frames, no
     torch. ``horizons`` [steps] and ``history`` must leave room in the window: ``history - 1 + max(horizons) <
-    window``."""
+    window``. ``across_weight`` (per-axis scales only; default :data:`ACROSS_WEIGHT`, 1 with ``per_axis=False``)
+    multiplies the across-lane error over its unit."""
 
     name = "multi-horizon"
     fitted = True
@@ -95,11 +104,13 @@ class MultiHorizon(Detector):
         horizons: Sequence[int] = HORIZONS,
         history: int = HISTORY,
         per_axis: bool = True,
+        across_weight: float | None = None,
     ) -> None:
         super().__init__(window, radius, batch_size)
         self.horizons = check_horizons(horizons, history, window)
         self.history = history
         self.per_axis = bool(per_axis)
+        self.across_weight = check_across_weight(across_weight, self.per_axis)
         self.mean: np.ndarray | None = None  # (F,) feature standardisation
         self.std: np.ndarray | None = None
         self.weights: np.ndarray | None = None  # (H, F + 1, 2) ridge weights per horizon, the last row the bias
@@ -167,6 +178,7 @@ class MultiHorizon(Detector):
             (len(self.horizons), 1, 1, 1) + self.scales.shape[1:]
         )
         if self.per_axis:
+            errors[..., 1] *= self.across_weight
             errors = np.max(errors, axis=-1)  # NaN stays NaN: both axes are missing together
         return np.where(np.isnan(errors).all(axis=0), np.nan, np.nanmax(np.nan_to_num(errors, nan=-np.inf), axis=0))
 
@@ -177,7 +189,13 @@ class MultiHorizon(Detector):
             "horizons": list(self.horizons),
             "history": self.history,
             "per_axis": self.per_axis,
+            "across_weight": self.across_weight,
         }
+
+    @classmethod
+    def from_config(cls, config: dict[str, Any]) -> MultiHorizon:
+        # a checkpoint written before the weight existed scored both axes at their unit
+        return cls(**{"across_weight": 1.0, **config})
 
     def state(self) -> dict[str, Any]:
         names = ("mean", "std", "weights", "scales")
@@ -189,6 +207,17 @@ class MultiHorizon(Detector):
         expected = (len(self.horizons), 2) if self.per_axis else (len(self.horizons),)
         if self.scales is not None and self.scales.shape != expected:
             raise ValueError(f"scales of shape {self.scales.shape} for a per_axis={self.per_axis} model ({expected})")
+
+
+def check_across_weight(weight: float | None, per_axis: bool) -> float:
+    """The across-lane weight ``weight`` resolves to (None: the default of its scaling), or a one-line UserError."""
+    if weight is None:
+        return ACROSS_WEIGHT if per_axis else 1.0
+    if isinstance(weight, bool) or not isinstance(weight, (int, float)) or not (0 < weight < np.inf):
+        raise UserError(f"multi-horizon across_weight must be a finite number > 0, got {weight!r}")
+    if not per_axis and weight != 1:
+        raise UserError(f"multi-horizon across_weight {weight!r} needs per-axis scales; give per_axis=True or weight 1")
+    return float(weight)
 
 
 def check_horizons(horizons: Sequence[int], history: int, window: int) -> tuple[int, ...]:
