@@ -46,13 +46,16 @@ def main() -> None:
     scaling.add_argument(
         "--across-weight", type=float, nargs="+", help="weights of the across-lane error, each a variant"
     )
+    ap.add_argument("--beside", action="store_true", help="the forecast state with the vehicles beside")
     args = ap.parse_args()
     splits = None
     for (horizons, history), weight in itertools.product(args.variants, args.across_weight or [None]):
         name = f"multi-horizon-{'-'.join(map(str, horizons))}-history{history}" + ("-norm" if args.norm else "")
-        name += "" if weight is None else f"-across{weight:g}"
+        name += ("" if weight is None else f"-across{weight:g}") + ("-beside" if args.beside else "")
         # refuses a bad variant before fitting any
-        det = MultiHorizon(horizons=horizons, history=history, per_axis=not args.norm, across_weight=weight)
+        det = MultiHorizon(
+            horizons=horizons, history=history, per_axis=not args.norm, across_weight=weight, beside=args.beside
+        )
         run = args.out / name
         reference = load_checkpoint(train_run("multi-horizon", args.data, run, progress=False))
         splits = splits or load_splits(args.data)

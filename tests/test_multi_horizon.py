@@ -119,3 +119,24 @@ def test_a_checkpoint_whose_scales_do_not_fit_its_scoring_is_refused(drifts):
     ckpt["config"].update(per_axis=False, across_weight=1.0)  # its scales are two a horizon, along and across
     with pytest.raises(UserError, match=r"does not rebuild it .*scales of shape \(5, 2\)"):
         detector_from_checkpoint(ckpt)
+
+
+def test_the_state_with_the_vehicles_beside_finds_them_and_only_them(drifts):
+    from saber_sim.models.horizon import ALONGSIDE, SAME_LANE, origin_features
+    from saber_sim.models.lane import lane_axes
+
+    preset, tables, det = drifts
+    frames = frame_tensors(tables["test"], preset.dt)
+    batch = gather(frames, window_starts(frames, det.window), det.window, det.radius)
+    axes = lane_axes(batch)
+    plain, extra = origin_features(batch, axes), origin_features(batch, axes, beside=True)
+    np.testing.assert_array_equal(extra[..., : plain.shape[-1]], plain)
+    inverse_left = extra[..., plain.shape[-1]]
+    rel = batch.R.astype(float)
+    ahead = np.einsum("btijk,btik->btij", rel, axes[0])
+    lateral = np.einsum("btijk,btik->btij", rel, axes[1])
+    others = batch.R_mask & ~np.eye(rel.shape[2], dtype=bool)
+    beside_left = (others & (np.abs(ahead) < ALONGSIDE) & (lateral >= SAME_LANE)).any(axis=-1)
+    assert beside_left.any() and (inverse_left > 0).any()
+    np.testing.assert_array_equal(inverse_left > 0, beside_left)
+    assert inverse_left.max() <= 1 / SAME_LANE

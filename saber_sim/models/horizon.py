@@ -43,6 +43,7 @@ QUANTILE = 0.99  #: of normal forecast errors at a horizon: that horizon's unit
 RIDGE = 1e-3  #: ridge penalty on the standardised features
 SAME_LANE = 2.0  # [m] a vehicle within this lateral distance, ahead, is in the lane
 MIN_GAP = 2.0  # [m] gaps below this count as this (the inverse gap stays bounded)
+ALONGSIDE = 7.5  # [m] a vehicle in a side lane less than this ahead or behind (1.5 car lengths) is beside
 #: across-lane errors over their unit count this many times along-lane ones (per-axis scales), chosen on a
 #: development stream: with 1 the along-lane tail sets a CUSUM's threshold (see the module docstring)
 ACROSS_WEIGHT = 1.5
@@ -52,9 +53,10 @@ FIT_STRIDE = 5  # [steps] between the training windows' starts: forecasts overla
 Axes = tuple[np.ndarray, np.ndarray]  #: ``(along, left)`` of :func:`saber_sim.models.lane.lane_axes`
 
 
-def origin_features(batch: WindowBatch, axes: Axes, history: int = HISTORY) -> np.ndarray:
+def origin_features(batch: WindowBatch, axes: Axes, history: int = HISTORY, beside: bool = False) -> np.ndarray:
     """The forecast state ``(B, T, N, F)`` of every vehicle step (see the module docstring), ``axes`` the batch's
-    lane axes; steps before ``history - 1`` repeat the first displacement."""
+    lane axes; steps before ``history - 1`` repeat the first displacement. ``beside``: also the nearest vehicle
+    beside on either side (:func:`beside_features`)."""
     along, left = axes
     X = batch.X.astype(float)
     past = [
@@ -67,8 +69,8 @@ def origin_features(batch: WindowBatch, axes: Axes, history: int = HISTORY) -> n
     rel = batch.R.astype(float)  # (B, T, N, N, 2): c^j - c^i
     ahead = np.einsum("btijk,btik->btij", rel, along)
     lateral = np.einsum("btijk,btik->btij", rel, left)
-    n = rel.shape[2]
-    in_lane = batch.R_mask & ~np.eye(n, dtype=bool) & (ahead > 0) & (np.abs(lateral) < SAME_LANE)
+    others = batch.R_mask & ~np.eye(rel.shape[2], dtype=bool)
+    in_lane = others & (ahead > 0) & (np.abs(lateral) < SAME_LANE)
     gap = np.where(in_lane, ahead, np.inf)
     leader = np.argmin(gap, axis=-1)  # (B, T, N)
     nearest = np.take_along_axis(gap, leader[..., None], axis=-1)[..., 0]
@@ -77,7 +79,25 @@ def origin_features(batch: WindowBatch, axes: Axes, history: int = HISTORY) -> n
     leader_step = np.take_along_axis(X, leader[..., None], axis=2)  # (B, T, N, 2)
     closing = np.where(has_leader, np.sum((X - leader_step) * along, axis=-1), 0.0)
     sides = [batch.L_mask[..., 1].astype(float), batch.L_mask[..., 2].astype(float)]
-    return np.stack([*motion, offset, *sides, inverse_gap, closing, closing * inverse_gap], axis=-1)
+    extra = beside_features(X, along, left, ahead, lateral, others) if beside else []
+    return np.stack([*motion, offset, *sides, inverse_gap, closing, closing * inverse_gap, *extra], axis=-1)
+
+
+def beside_features(
+    X: np.ndarray, along: np.ndarray, left: np.ndarray, ahead: np.ndarray, lateral: np.ndarray, others: np.ndarray
+) -> list[np.ndarray]:
+    """Per side (left, right) of every vehicle step: the inverse lateral gap [1/m] to the nearest vehicle beside
+    it in a side lane (0: none) and the speed [m/step] at which it closes in sideways on that vehicle, times it."""
+    out = []
+    for sign in (1.0, -1.0):
+        gap = np.where(others & (np.abs(ahead) < ALONGSIDE) & (sign * lateral >= SAME_LANE), sign * lateral, np.inf)
+        nearest = np.argmin(gap, axis=-1)
+        distance = np.take_along_axis(gap, nearest[..., None], axis=-1)[..., 0]
+        inverse = np.where(np.isfinite(distance), 1.0 / np.maximum(distance, MIN_GAP), 0.0)
+        neighbour = np.take_along_axis(X, nearest[..., None], axis=2)
+        closing = sign * np.sum((X - neighbour) * left, axis=-1)
+        out += [inverse, np.where(np.isfinite(distance), closing, 0.0) * inverse]
+    return out
 
 
 def displacement_ahead(batch: WindowBatch, axes: Axes, h: int) -> np.ndarray:
@@ -105,12 +125,14 @@ class MultiHorizon(Detector):
         history: int = HISTORY,
         per_axis: bool = True,
         across_weight: float | None = None,
+        beside: bool = False,
     ) -> None:
         super().__init__(window, radius, batch_size)
         self.horizons = check_horizons(horizons, history, window)
         self.history = history
         self.per_axis = bool(per_axis)
         self.across_weight = check_across_weight(across_weight, self.per_axis)
+        self.beside = bool(beside)
         self.mean: np.ndarray | None = None  # (F,) feature standardisation
         self.std: np.ndarray | None = None
         self.weights: np.ndarray | None = None  # (H, F + 1, 2) ridge weights per horizon, the last row the bias
@@ -126,7 +148,7 @@ class MultiHorizon(Detector):
         for i in range(0, len(starts), self.eval_batch_size):
             batch = gather(train, starts[i : i + self.eval_batch_size], self.window, self.radius)
             axes = lane_axes(batch)
-            features = origin_features(batch, axes, self.history)
+            features = origin_features(batch, axes, self.history, self.beside)
             for h, out in zip(self.horizons, pairs):
                 out.append(self._pairs(batch, axes, features, h))
         stacked = [(np.concatenate([f for f, _ in p]), np.concatenate([y for _, y in p])) for p in pairs]
@@ -165,7 +187,7 @@ class MultiHorizon(Detector):
         if self.weights is None:
             raise RuntimeError(f"{self.name}: fit it on normal frames first")
         axes = lane_axes(batch)
-        f = self._design(origin_features(batch, axes, self.history))
+        f = self._design(origin_features(batch, axes, self.history, self.beside))
         B, T, N = f.shape[:3]
         out = np.full((len(self.horizons), B, T, N, 2), np.nan)
         for i, h in enumerate(self.horizons):
@@ -190,6 +212,7 @@ class MultiHorizon(Detector):
             "history": self.history,
             "per_axis": self.per_axis,
             "across_weight": self.across_weight,
+            "beside": self.beside,
         }
 
     @classmethod
