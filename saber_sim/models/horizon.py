@@ -79,12 +79,12 @@ def origin_features(batch: WindowBatch, axes: Axes, history: int = HISTORY, besi
     leader_step = np.take_along_axis(X, leader[..., None], axis=2)  # (B, T, N, 2)
     closing = np.where(has_leader, np.sum((X - leader_step) * along, axis=-1), 0.0)
     sides = [batch.L_mask[..., 1].astype(float), batch.L_mask[..., 2].astype(float)]
-    extra = beside_features(X, along, left, ahead, lateral, others) if beside else []
+    extra = beside_features(X, left, ahead, lateral, others) if beside else []
     return np.stack([*motion, offset, *sides, inverse_gap, closing, closing * inverse_gap, *extra], axis=-1)
 
 
 def beside_features(
-    X: np.ndarray, along: np.ndarray, left: np.ndarray, ahead: np.ndarray, lateral: np.ndarray, others: np.ndarray
+    X: np.ndarray, left: np.ndarray, ahead: np.ndarray, lateral: np.ndarray, others: np.ndarray
 ) -> list[np.ndarray]:
     """Per side (left, right) of every vehicle step: the inverse lateral gap [1/m] to the nearest vehicle beside
     it in a side lane (0: none) and the speed [m/step] at which it closes in sideways on that vehicle, times it."""
@@ -111,7 +111,8 @@ class MultiHorizon(Detector):
     """The multi-horizon forecaster (see the module docstring); ridge regressions fitted on normal frames, no
     torch. ``horizons`` [steps] and ``history`` must leave room in the window: ``history - 1 + max(horizons) <
     window``. ``across_weight`` (per-axis scales only; default :data:`ACROSS_WEIGHT`, 1 with ``per_axis=False``)
-    multiplies the across-lane error over its unit."""
+    multiplies the across-lane error over its unit; ``beside`` adds the nearest vehicle beside on either side to
+    the state (an ablation: no gain measured)."""
 
     name = "multi-horizon"
     fitted = True
