@@ -67,7 +67,7 @@ def test_the_across_lane_weight_multiplies_the_across_lane_error_alone(drifts):
     for weight in (1.0, 3.0):
         weighted = MultiHorizon.from_config({**det.config_dict(), "across_weight": weight})
         weighted.load_state(det.state())
-        expected = np.nanmax(np.maximum(unit[..., 0], weight * unit[..., 1]), axis=0)
+        expected = np.fmax.reduce(np.maximum(unit[..., 0], weight * unit[..., 1]), axis=0)  # NaN where all are
         np.testing.assert_allclose(weighted.window_errors(batch), expected)
     assert det.across_weight == 1.5  # the default
 
