@@ -1,13 +1,14 @@
 """Multi-horizon variants as run folders, for choosing the forecast horizons on a development stream.
 
     python benchmarks/horizons.py --data data/maad --out out/horizons --variants 5,10,13 1,3,6,9,13 5,8,11:4
-                                  [--norm | --across-weight W [W ...]]
+                                  [--norm | --across-weight W [W ...]] [--beside]
     python benchmarks/detection.py --cache DEV_CACHE --checkpoint out/horizons/* --rates 1 3 10 --per-regime
 
 Each variant ``H1,H2,...[:HISTORY]`` (horizons and history in steps) is the ``multi-horizon``
 detector with those settings (``--norm``: each horizon's error as its norm over one scale, not
 along and across the lane apart; ``--across-weight``: one variant per weight of the across-lane
-error), fitted on ``--data`` as ``train.py`` fits it, written to
+error; ``--beside``: the vehicles beside in the forecast state), fitted on ``--data`` as
+``train.py`` fits it, written to
 ``OUT/multi-horizon-<variant>/`` with the checkpoint fields of a ``train.py`` run (dataset meta,
 completion), so that every command taking a run takes it.
 """
@@ -52,7 +53,7 @@ def main() -> None:
     for (horizons, history), weight in itertools.product(args.variants, args.across_weight or [None]):
         name = f"multi-horizon-{'-'.join(map(str, horizons))}-history{history}" + ("-norm" if args.norm else "")
         name += ("" if weight is None else f"-across{weight:g}") + ("-beside" if args.beside else "")
-        # refuses a bad variant before fitting any
+        # refuses a bad variant before fitting it
         det = MultiHorizon(
             horizons=horizons, history=history, per_axis=not args.norm, across_weight=weight, beside=args.beside
         )
