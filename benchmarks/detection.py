@@ -1,7 +1,8 @@
 """Detection at low false-alarm budgets, on recorded closed-loop drives: detectors and their ablations side by side.
 
     python benchmarks/detection.py --cache DIR --checkpoint RUN [RUN ...] [--model cvm] [--rates 1 10 100]
-                                   [--per-regime] [--alarms OUT [--alarm-rate 1]] [--workers 2]
+                                   [--per-regime] [--reference-quantile 0.95] [--alarms OUT [--alarm-rate 1]]
+                                   [--workers 2]
 
 ``DIR`` is a drive cache of ``saber-sim closed-loop --cache DIR`` (its calibration, normal and
 unwarned anomaly drives, for the first ego). Every detector scores the same recorded drives; its
@@ -27,9 +28,10 @@ from pathlib import Path
 import numpy as np
 
 from saber_sim.cli import run_reporting_errors
+from saber_sim.cli.closed_loop import check_quantile
 from saber_sim.data.presets import preset_from_config
 from saber_sim.models.base import Detector, checkpoint_path
-from saber_sim.online.alarms import AlarmRule
+from saber_sim.online.alarms import REFERENCE_QUANTILE, AlarmRule
 from saber_sim.online.closed_loop import FALSE_ALARMS_PER_HOUR
 from saber_sim.online.closed_loop.cache import code_fingerprint, read_records, score_cached, table_files
 from saber_sim.online.closed_loop.drive import Setup
@@ -45,10 +47,17 @@ def main() -> None:
     ap.add_argument("--model", nargs="+", default=[], choices=("cvm",))
     ap.add_argument("--rates", type=float, nargs="+", default=[1.0, 10.0, 100.0])
     ap.add_argument("--per-regime", action="store_true", help="also the rules calibrated per driving regime")
+    ap.add_argument(
+        "--reference-quantile",
+        type=float,
+        default=REFERENCE_QUANTILE,
+        help="the quantile of normal scores each CUSUM step subtracts",
+    )
     ap.add_argument("--alarms", type=Path, help="write each detector's rule at --alarm-rate to this folder")
     ap.add_argument("--alarm-rate", type=float, default=FALSE_ALARMS_PER_HOUR, help="[1/h] the budget of --alarms")
     ap.add_argument("--workers", type=int, default=2)
     args = ap.parse_args()
+    check_quantile(args.reference_quantile)
     rates = sorted({*args.rates, args.alarm_rate} if args.alarms else set(args.rates))
     cache = Path(args.cache)
     meta = json.loads((cache / "meta.json").read_text())
@@ -88,7 +97,9 @@ def main() -> None:
     variants += [(which, True) for which in range(len(detectors))] if args.per_regime else []
     for which, per_regime in variants:
         det = detectors[which]
-        rules = calibrate_rules(setup, which, drives["calibration"], rates, meta["seed"], behaviours, per_regime)
+        rules = calibrate_rules(
+            setup, which, drives["calibration"], rates, meta["seed"], behaviours, per_regime, args.reference_quantile
+        )
         if args.alarms and per_regime == args.per_regime:
             save_rule(rules[args.alarm_rate], rule_path(args.alarms, which, det), args.alarm_rate)
         name = labels[which] + (", per regime" if per_regime else "")

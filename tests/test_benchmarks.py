@@ -79,8 +79,9 @@ def test_detection_writes_the_rule_a_closed_loop_run_of_the_same_cache_writes(
 
     loop = ["closed-loop", "--model", "cvm", "--preset", "tiny", "--behaviours", "wrong_way", "--episodes", "1"]
     cache, out = tmp_path / "cache", tmp_path / "cl"
-    argv = [*loop, *closed_loop_sizes, "--rates", "600", "--cache", str(cache), "--out", str(out), "--no-progress"]
-    assert cli(argv) == 0  # one reference (the sizes' rule): a rule per regime needs more hours than a test drives
+    assert (
+        cli(argv_loop(loop, closed_loop_sizes, cache, out)) == 0
+    )  # one reference (the sizes' rule): a rule per regime needs more hours than a test drives
     module = _load(next(p for p in BENCHMARKS if p.stem == "detection"), monkeypatch)
     argv = ["detection.py", "--cache", str(cache), "--model", "cvm", "--rates", "600", "--workers", "1"]
     monkeypatch.setattr("sys.argv", [*argv, "--alarms", str(tmp_path / "rules"), "--alarm-rate", "600"])
@@ -92,12 +93,27 @@ def test_detection_writes_the_rule_a_closed_loop_run_of_the_same_cache_writes(
     with pytest.raises(UserError, match="alarm-0-cvm.json exists; give another --alarms folder"):
         module.main()
     assert written.read_text() == (out / "alarm.json").read_text()
+    # another CUSUM reference: the same rule from both, its quantile recorded, its reference higher
+    assert cli([*argv_loop(loop, closed_loop_sizes, cache, tmp_path / "cl98"), "--reference-quantile", "0.98"]) == 0
+    rule98 = ["--reference-quantile", "0.98", "--alarms", str(tmp_path / "rules98"), "--alarm-rate", "600"]
+    monkeypatch.setattr("sys.argv", [*argv, *rule98])
+    module.main()
+    high = json.loads((tmp_path / "rules98" / "alarm-0-cvm.json").read_text())
+    assert high == json.loads((tmp_path / "cl98" / "alarm.json").read_text())
+    low = json.loads(written.read_text())
+    assert high["calibration"]["reference_quantile"] == 0.98 and low["calibration"]["reference_quantile"] == 0.95
+    assert high["reference"] > low["reference"]
     meta = json.loads((cache / "meta.json").read_text())
     (cache / "meta.json").write_text(json.dumps({**meta, "code": "0" * 64}))  # recorded by other simulation code
     monkeypatch.setattr("sys.argv", argv)
     module.main()
     printed = capsys.readouterr()
     assert "| cvm | 600 |" in printed.out and "was recorded by other simulation code" in printed.err
+
+
+def argv_loop(loop: list[str], sizes: list[str], cache: Path, out: Path) -> list[str]:
+    """A closed-loop command line of ``loop`` at 600 alarms per hour with ``sizes``, its drives cached in ``cache``."""
+    return [*loop, *sizes, "--rates", "600", "--cache", str(cache), "--out", str(out), "--no-progress"]
 
 
 def test_the_horizon_variants_are_runs_of_their_settings_and_a_bad_one_writes_nothing(

@@ -8,7 +8,13 @@ from saber_sim.cli.common import list_item, positive_int, seed_of, shared_flags,
 from saber_sim.util.errors import UserError
 
 #: the flags of :func:`add_budget_flags`
-BUDGET_FLAGS = ("--false-alarms-per-hour", "--calibration-hours", "--normal-hours", "--one-reference")
+BUDGET_FLAGS = (
+    "--false-alarms-per-hour",
+    "--calibration-hours",
+    "--normal-hours",
+    "--one-reference",
+    "--reference-quantile",
+)
 
 PLAIN_EGOS = ("reactive", "passive")  # the built-in egos, by name; any other --ego is a plug-in spec
 
@@ -20,6 +26,7 @@ def add_budget_flags(p, when: str = "") -> None:
     Each defaults to None (not given), so that a flag given where it cannot act is an error;
     :func:`budget_of` fills in the library's defaults.
     """
+    from saber_sim.online.alarms import REFERENCE_QUANTILE
     from saber_sim.online.closed_loop import CALIBRATION_HOURS, FALSE_ALARMS_PER_HOUR, NORMAL_HOURS
 
     p.add_argument(
@@ -46,11 +53,17 @@ def add_budget_flags(p, when: str = "") -> None:
         help=f"{when}the baseline alarm rule: one CUSUM reference for every step (default: one per driving regime, "
         "lane keeping, lateral motion and slow, under one threshold)",
     )
+    p.add_argument(
+        "--reference-quantile",
+        type=float,
+        help=f"{when}the quantile of normal scores each CUSUM step subtracts (default: {REFERENCE_QUANTILE:g})",
+    )
 
 
 def budget_of(args, alarm=None) -> dict[str, float | bool]:
     """The budget flags' values (keywords of ``closed_loop_eval``), the library's defaults where not given; the
     alarm budget of an ``alarm`` rule given instead of calibrated, which the egos are run at."""
+    from saber_sim.online.alarms import REFERENCE_QUANTILE
     from saber_sim.online.closed_loop import CALIBRATION_HOURS, FALSE_ALARMS_PER_HOUR, NORMAL_HOURS, PER_REGIME
 
     rate = args.false_alarms_per_hour if alarm is None else alarm.false_alarms_per_hour
@@ -58,7 +71,15 @@ def budget_of(args, alarm=None) -> dict[str, float | bool]:
     defaults = (FALSE_ALARMS_PER_HOUR, CALIBRATION_HOURS, NORMAL_HOURS)
     keys = ("false_alarms_per_hour", "calibration_hours", "normal_hours")
     out = {key: default if value is None else value for key, value, default in zip(keys, given, defaults)}
-    return {**out, "per_regime": False if args.one_reference else PER_REGIME}
+    quantile = REFERENCE_QUANTILE if args.reference_quantile is None else check_quantile(args.reference_quantile)
+    return {**out, "per_regime": False if args.one_reference else PER_REGIME, "reference_quantile": quantile}
+
+
+def check_quantile(q: float) -> float:
+    """``--reference-quantile`` ``q``, or a one-line UserError unless it lies in (0, 1)."""
+    if not 0.0 < q < 1.0:
+        raise UserError(f"--reference-quantile must lie between 0 and 1, got {q}; give e.g. 0.95")
+    return q
 
 
 def add_parser(sub) -> None:

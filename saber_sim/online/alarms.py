@@ -289,7 +289,8 @@ def calibrate(
     finite = scores[np.isfinite(scores)]
     if not len(finite):
         raise UserError("no scored steps in the normal driving: episodes shorter than the detector's window?")
-    quantile = reference_quantile if reference is None else None
+    # a reference given: the quantile it came from, if the caller's calibration record names one
+    quantile = reference_quantile if reference is None else (calibration or {}).get("reference_quantile")
     if reference is None:
         if not 0.0 < reference_quantile < 1.0:
             raise UserError(f"reference_quantile must be in (0, 1), got {reference_quantile}")

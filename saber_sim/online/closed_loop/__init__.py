@@ -63,7 +63,7 @@ from policies.behaviour import get_behaviour, qualified_name
 from policies.ego import Ego, ReactiveEgo
 from saber_sim.data.presets import Preset
 from saber_sim.models.base import Detector
-from saber_sim.online.alarms import MIN_EVENTS, AlarmRule, check_rate
+from saber_sim.online.alarms import MIN_EVENTS, REFERENCE_QUANTILE, AlarmRule, check_rate
 from saber_sim.online.closed_loop.cache import (
     check_cache,
     read_records,
@@ -179,6 +179,7 @@ def closed_loop_compare(
     egos: Sequence[Ego] | None = None,
     alarm_delays: Sequence[float] = (0.0,),
     per_regime: bool = PER_REGIME,
+    reference_quantile: float = REFERENCE_QUANTILE,
     workers: int = 1,
     progress: bool = False,
     cache: str | os.PathLike | None = None,
@@ -189,7 +190,8 @@ def closed_loop_compare(
     calibration, operating curve and alarm-warned drives. ``egos``: default one
     :class:`~policies.ego.ReactiveEgo`. ``cache``: a folder that keeps the shared drives for later
     runs of the same settings (:mod:`saber_sim.online.closed_loop.cache`). ``per_regime``: alarm rules
-    calibrated per driving regime (:mod:`saber_sim.online.alarms`; False: the baseline CUSUM). Definitions in the module
+    calibrated per driving regime (:mod:`saber_sim.online.alarms`; False: the baseline CUSUM), their CUSUM
+    reference the ``reference_quantile`` of normal scores. Definitions in the module
     docstring; each report is built by :func:`saber_sim.online.closed_loop.report.build_report`.
     """
     alarms = list(alarms) if alarms is not None else [None] * len(detectors)
@@ -218,7 +220,9 @@ def closed_loop_compare(
     shared = _shared_drives(setup, egos, behaviours, anomaly, sizes, workers, progress, Path(cache) if cache else None)
     reports = []
     for which, alarm in enumerate(alarms):
-        rules = calibrate_rules(setup, which, shared["calibration"], rates, seed, behaviours, per_regime)
+        rules = calibrate_rules(
+            setup, which, shared["calibration"], rates, seed, behaviours, per_regime, reference_quantile
+        )
         if alarm is not None:
             rules[rate] = alarm
         warned = {

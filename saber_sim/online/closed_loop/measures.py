@@ -8,7 +8,7 @@ import numpy as np
 
 from envs.divided_highway import SUBJECT_VID
 from policies.behaviour import NORMAL
-from saber_sim.online.alarms import MIN_EVENTS, AlarmRule, calibrate, fingerprint
+from saber_sim.online.alarms import MIN_EVENTS, REFERENCE_QUANTILE, AlarmRule, calibrate, fingerprint
 from saber_sim.online.closed_loop.drive import Drive, Setup
 from saber_sim.util.errors import UserError
 
@@ -93,9 +93,11 @@ def calibrate_rules(
     seed: int,
     behaviours: Sequence[str],
     per_regime: bool = False,
+    reference_quantile: float = REFERENCE_QUANTILE,
 ) -> dict[float, AlarmRule | None]:
-    """Detector ``which``'s rule per rate (None where the calibration hours are too few), sharing one reference
-    (with ``per_regime``, one per regime: :mod:`saber_sim.online.alarms`)."""
+    """Detector ``which``'s rule per rate (None where the calibration hours are too few), sharing one reference,
+    the ``reference_quantile`` of the normal scores (with ``per_regime``, one per regime:
+    :mod:`saber_sim.online.alarms`)."""
     scores, _, regimes = streams(calibration, which)
     regimes = regimes if per_regime else None
     hours = hours_of(calibration)
@@ -114,7 +116,8 @@ def calibrate_rules(
             f"{hours:.3g} h of calibration driving estimate no rate of {sorted(rates)} per hour; "
             f"{MIN_EVENTS / max(rates):.3g} h are needed at least"
         )
-    base = calibrate(scores, hours, max(rates), calibration=info, regimes=regimes)
+    base = calibrate(scores, hours, max(rates), reference_quantile, calibration=info, regimes=regimes)
+    info["reference_quantile"] = reference_quantile  # the shared reference's, kept in every rule
     return {
         r: calibrate(
             scores, hours, r, reference=base.reference, calibration=info, regimes=regimes, references=base.references
