@@ -28,10 +28,9 @@ from pathlib import Path
 import numpy as np
 
 from saber_sim.cli import run_reporting_errors
-from saber_sim.cli.closed_loop import check_quantile
 from saber_sim.data.presets import preset_from_config
 from saber_sim.models.base import Detector, checkpoint_path
-from saber_sim.online.alarms import REFERENCE_QUANTILE, AlarmRule
+from saber_sim.online.alarms import REFERENCE_QUANTILE, AlarmRule, check_reference_quantile
 from saber_sim.online.closed_loop import FALSE_ALARMS_PER_HOUR
 from saber_sim.online.closed_loop.cache import code_fingerprint, read_records, score_cached, table_files
 from saber_sim.online.closed_loop.drive import Setup
@@ -57,7 +56,7 @@ def main() -> None:
     ap.add_argument("--alarm-rate", type=float, default=FALSE_ALARMS_PER_HOUR, help="[1/h] the budget of --alarms")
     ap.add_argument("--workers", type=int, default=2)
     args = ap.parse_args()
-    check_quantile(args.reference_quantile)
+    check_reference_quantile(args.reference_quantile)
     rates = sorted({*args.rates, args.alarm_rate} if args.alarms else set(args.rates))
     cache = Path(args.cache)
     meta = json.loads((cache / "meta.json").read_text())

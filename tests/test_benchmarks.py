@@ -79,9 +79,8 @@ def test_detection_writes_the_rule_a_closed_loop_run_of_the_same_cache_writes(
 
     loop = ["closed-loop", "--model", "cvm", "--preset", "tiny", "--behaviours", "wrong_way", "--episodes", "1"]
     cache, out = tmp_path / "cache", tmp_path / "cl"
-    assert (
-        cli(argv_loop(loop, closed_loop_sizes, cache, out)) == 0
-    )  # one reference (the sizes' rule): a rule per regime needs more hours than a test drives
+    # one reference (the sizes' rule): a rule per regime needs more hours than a test drives
+    assert cli(argv_loop(loop, closed_loop_sizes, cache, out)) == 0
     module = _load(next(p for p in BENCHMARKS if p.stem == "detection"), monkeypatch)
     argv = ["detection.py", "--cache", str(cache), "--model", "cvm", "--rates", "600", "--workers", "1"]
     monkeypatch.setattr("sys.argv", [*argv, "--alarms", str(tmp_path / "rules"), "--alarm-rate", "600"])
@@ -131,11 +130,7 @@ def test_the_horizon_variants_are_runs_of_their_settings_and_a_bad_one_writes_no
             str(tiny_dataset),
             "--out",
             str(out),
-            "--variants",
-            "3,6:3",
-            "--across-weight",
-            "1",
-            "2",
+            *"--variants 3,6:3 --across-weight 1 2".split(),
         ],
     )
     bench.main()

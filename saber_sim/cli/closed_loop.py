@@ -63,7 +63,7 @@ def add_budget_flags(p, when: str = "") -> None:
 def budget_of(args, alarm=None) -> dict[str, float | bool]:
     """The budget flags' values (keywords of ``closed_loop_eval``), the library's defaults where not given; the
     alarm budget of an ``alarm`` rule given instead of calibrated, which the egos are run at."""
-    from saber_sim.online.alarms import REFERENCE_QUANTILE
+    from saber_sim.online.alarms import REFERENCE_QUANTILE, check_reference_quantile
     from saber_sim.online.closed_loop import CALIBRATION_HOURS, FALSE_ALARMS_PER_HOUR, NORMAL_HOURS, PER_REGIME
 
     rate = args.false_alarms_per_hour if alarm is None else alarm.false_alarms_per_hour
@@ -71,15 +71,8 @@ def budget_of(args, alarm=None) -> dict[str, float | bool]:
     defaults = (FALSE_ALARMS_PER_HOUR, CALIBRATION_HOURS, NORMAL_HOURS)
     keys = ("false_alarms_per_hour", "calibration_hours", "normal_hours")
     out = {key: default if value is None else value for key, value, default in zip(keys, given, defaults)}
-    quantile = REFERENCE_QUANTILE if args.reference_quantile is None else check_quantile(args.reference_quantile)
-    return {**out, "per_regime": False if args.one_reference else PER_REGIME, "reference_quantile": quantile}
-
-
-def check_quantile(q: float) -> float:
-    """``--reference-quantile`` ``q``, or a one-line UserError unless it lies in (0, 1)."""
-    if not 0.0 < q < 1.0:
-        raise UserError(f"--reference-quantile must lie between 0 and 1, got {q}; give e.g. 0.95")
-    return q
+    q = REFERENCE_QUANTILE if args.reference_quantile is None else check_reference_quantile(args.reference_quantile)
+    return {**out, "per_regime": False if args.one_reference else PER_REGIME, "reference_quantile": q}
 
 
 def add_parser(sub) -> None:

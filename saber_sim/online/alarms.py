@@ -231,6 +231,13 @@ def check_rate(rate: float, name: str = "--false-alarms-per-hour") -> float:
     return float(rate)
 
 
+def check_reference_quantile(q: float, name: str = "--reference-quantile") -> float:
+    """``q`` as a float, or a UserError naming ``name`` unless it lies in (0, 1)."""
+    if not (_real(q) and 0.0 < q < 1.0):
+        raise UserError(f"{name} must lie between 0 and 1, got {q}; give e.g. {REFERENCE_QUANTILE:g}")
+    return float(q)
+
+
 def _real(x: Any) -> bool:
     return isinstance(x, numbers.Real) and not isinstance(x, bool)
 
@@ -292,9 +299,7 @@ def calibrate(
     # a reference given: the quantile it came from, if the caller's calibration record names one
     quantile = reference_quantile if reference is None else (calibration or {}).get("reference_quantile")
     if reference is None:
-        if not 0.0 < reference_quantile < 1.0:
-            raise UserError(f"reference_quantile must be in (0, 1), got {reference_quantile}")
-        reference = float(np.quantile(finite, reference_quantile))
+        reference = float(np.quantile(finite, check_reference_quantile(reference_quantile, "reference_quantile")))
     if regimes is not None and references is None:
         references = regime_references(scores, regimes, hours, reference_quantile)
     rule = AlarmRule(float(reference), 0.0, rate, {}, None if references is None else dict(references))
