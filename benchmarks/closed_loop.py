@@ -4,19 +4,23 @@
                                      [--normal-hours 2] [--false-alarms-per-hour 1] [--delays 0 1 2]
                                      [--workers 2] [--cache out/closed_loop_cache] [--out out/closed_loop_benchmark]
                                      [--rules-only] [--rules-calibration-hours 3] [--rules-episodes 10]
+    python benchmarks/closed_loop.py --from OUT
 
 Part 1 (``--seed``, default 0): every trained run and CVM on the same closed-loop episodes
 (:func:`saber_sim.online.closed_loop.closed_loop_compare`), the reactive ego's alarms given
 ``--delays`` seconds late: each model's operating and safety curves, the egos per class, and the
 summary figure (mean avoided share over 0.3-10 false alarms per hour, 95 % bootstrap interval) by
-which the models are ranked, with how many times the episodes would tell each pair apart. Checks and
+which the models are ranked, with each pair's paired difference on the same episodes (95 % interval)
+and how many times the episodes would tell the pair apart. Checks and
 targets, reported, not asserted: the unwarned ego endangered (>= 25 % collisions or >= 50 % of
 drives below 1 s TTC) in >= 8 classes, and in >= 6 of them the oracle's collisions at most a third
-of the unwarned ones; the delayed alarms come out lower (0 s > 1 s > 2 s) beyond the intervals; at 1
+of the unwarned ones; the delayed alarms come out lower (0 s > 1 s > 2 s), each paired difference
+beyond its 95 % interval; at 1
 false alarm per hour >= 70 % of anomaly episodes detected with a mean delay <= 2 s, at 10 per hour
 >= 85 % and <= 1.5 s with every class >= 50 %. Writes ``OUT/`` (closed_loop.json of every model,
 .md, alarm rules, plots) and prints the run's wall time; the progress bars time each set of drives
-(a second run with the same ``--cache`` drives none of the shared ones).
+(a second run with the same ``--cache`` drives none of the shared ones). ``--from OUT`` prints the
+same tables from a saved ``OUT/closed_loop.json``.
 
 Part 2 (``--seed + 1``, a development stream apart from part 1's episodes): the alarm rule's
 choice, measured. On the same unwarned drives, at each budget, the per-vehicle CUSUM with its
@@ -38,11 +42,17 @@ from policies.ego import ReactiveEgo
 from saber_sim.cli import run_reporting_errors
 from saber_sim.data.presets import MAAD_CLASSES
 from saber_sim.online.alarms import calibrate, check_rate
-from saber_sim.online.closed_loop import RATES, closed_loop_compare
+from saber_sim.online.closed_loop import RATES, closed_loop_compare, summary
 from saber_sim.online.closed_loop.drive import Setup, run_drives
 from saber_sim.online.closed_loop.episodes import plan
 from saber_sim.online.closed_loop.measures import detections, hours_of, streams
-from saber_sim.online.closed_loop.report import avoidable, closed_loop_markdown, write_outputs
+from saber_sim.online.closed_loop.report import (
+    avoidable,
+    closed_loop_markdown,
+    comparison_markdown,
+    read_reports,
+    write_outputs,
+)
 from saber_sim.runs import detectors_and_preset
 
 QUANTILES = (0.9, 0.95, 0.99)  # CUSUM references compared in part 2
@@ -67,7 +77,7 @@ def calibrate_frame_flag(scores: np.ndarray, hours: float, rate: float) -> float
     return hi
 
 
-def summary(records: list, delays: list[float | None]) -> tuple[float, float]:
+def detected_and_delay(records: list, delays: list[float | None]) -> tuple[float, float]:
     started = [d for r, d in zip(records, delays) if r.started]
     hit = [d for d in started if d is not None]
     return len(hit) / max(len(started), 1), float(np.mean(hit)) if hit else float("nan")
@@ -102,11 +112,12 @@ def compare_rules(setup: Setup, args) -> None:
             for q in QUANTILES:
                 rule = calibrate(cal_s, h_cal, rate, reference_quantile=q)
                 fa = rule.count(norm_s) / h_norm
-                d, delay = summary(anomaly, detections(anomaly, rule.in_alarm, dt, which))
+                d, delay = detected_and_delay(anomaly, detections(anomaly, rule.in_alarm, dt, which))
                 print(f"| {det.name} | {rate:g} | CUSUM, reference q{q:g} | {fa:.2f} | {100 * d:.1f} | {delay:.2f} |")
             tau = calibrate_frame_flag(cal_s, h_cal, rate)
             fa = frame_alarms(norm_s, tau)[1] / h_norm
-            d, delay = summary(anomaly, detections(anomaly, lambda s, r, tau=tau: frame_alarms(s, tau)[0], dt, which))
+            flagged = detections(anomaly, lambda s, r, tau=tau: frame_alarms(s, tau)[0], dt, which)
+            d, delay = detected_and_delay(anomaly, flagged)
             print(f"| {det.name} | {rate:g} | per-frame flag | {fa:.2f} | {100 * d:.1f} | {delay:.2f} |")
 
 
@@ -154,32 +165,27 @@ def targets(rep: dict) -> list[tuple[str, str, bool]]:
 
 
 def delay_check(rep: dict) -> tuple[str, bool]:
-    """Whether the summary falls with each delay beyond the bootstrap intervals (each lower bound above the next
-    upper bound), as text."""
-    by_delay = rep["summary"][rep["egos"][0]]
-    points = [(float(d), s) for d, s in sorted(by_delay.items(), key=lambda kv: float(kv[0]))]
-    shown = ", ".join(f"{d:g} s: {_pct(s['avoided_share'])} [{_interval(s['ci95'])}]" for d, s in points)
-    ok = all(
-        a["ci95"] is not None and b["ci95"] is not None and a["ci95"][0] > b["ci95"][1]
-        for (_, a), (_, b) in zip(points, points[1:])
+    """Whether the summary falls with each delay beyond the 95 % interval of the paired difference, as text."""
+    pairs = summary.delay_check(rep, rep["egos"][0])
+    shown = ", ".join(
+        f"{c['earlier_s']:g} s minus {c['later_s']:g} s: {_pct(c['difference'])} [{_interval(c['ci95'])}]"
+        for c in pairs
     )
-    return shown, ok and len(points) > 1
+    ok = bool(pairs) and all(c["ci95"] is not None and c["ci95"][0] > 0 for c in pairs)
+    return shown, ok
 
 
-def episodes_to_separate(a: dict, b: dict) -> float | None:
-    """How many times the episodes would tell two summary figures apart: 1 where their 95 % intervals do not
-    overlap, else the factor that shrinks the intervals (as 1 / sqrt(episodes)) until their summed half-widths
-    fit in the difference; None where either is missing or they are equal."""
-    if a["ci95"] is None or b["ci95"] is None or a["avoided_share"] is None or b["avoided_share"] is None:
-        return None
-    lower, upper = sorted((a, b), key=lambda s: s["avoided_share"])
-    if upper["ci95"][0] > lower["ci95"][1]:
-        return 1.0
-    gap = upper["avoided_share"] - lower["avoided_share"]
-    if gap <= 0:
-        return None
-    half_widths = sum((s["ci95"][1] - s["ci95"][0]) / 2 for s in (a, b))
-    return (half_widths / gap) ** 2
+def print_reports(reports: list[dict]) -> None:
+    """Every model's report, its targets and delay check, then the ranking with paired differences."""
+    for rep in reports:
+        print(closed_loop_markdown(rep))
+        print(f"Targets ({rep['model']}):\n\n| target | measured | met |\n|---|---|---|")
+        for name, value, met in targets(rep):
+            print(f"| {name} | {value} | {'yes' if met else 'no'} |")
+        shown, ok = delay_check(rep)
+        print(f"| delayed alarms lower, paired difference beyond its interval | {shown} | {'yes' if ok else 'no'} |\n")
+    if len(reports) > 1:
+        print(comparison_markdown(reports))
 
 
 def _pct(x) -> str:
@@ -202,11 +208,15 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--cache", help="drive cache folder (reused by later runs of the same settings)")
     ap.add_argument("--out", default="out/closed_loop_benchmark")
+    ap.add_argument("--from", dest="saved", help="report a saved part 1 output folder (OUT) again, driving nothing")
     ap.add_argument("--rules-only", action="store_true", help="part 2 only")
     ap.add_argument("--no-rules", action="store_true", help="part 1 only")
     ap.add_argument("--rules-calibration-hours", type=float, default=3.0, help="part 2: [h] of calibration")
     ap.add_argument("--rules-episodes", type=int, default=10, help="part 2: anomaly episodes per class")
     args = ap.parse_args()
+    if args.saved:
+        print_reports(read_reports(args.saved))
+        return
     check_rate(args.false_alarms_per_hour)
     detectors, preset = detectors_and_preset(args.checkpoint, ["cvm"])
     if not args.rules_only:
@@ -228,26 +238,7 @@ def main() -> None:
         )
         print(f"wall time: {(time.perf_counter() - start) / 60:.1f} min for {len(detectors)} models\n")
         out = write_outputs(reports, args.out, overwrite=True)
-        for rep in reports:
-            print(closed_loop_markdown(rep))
-            print(f"Targets ({rep['model']}):\n\n| target | measured | met |\n|---|---|---|")
-            for name, value, met in targets(rep):
-                print(f"| {name} | {value} | {'yes' if met else 'no'} |")
-            shown, ok = delay_check(rep)
-            print(
-                f"| delayed alarms lower beyond the intervals (0 s > 1 s > 2 s) | {shown} | {'yes' if ok else 'no'} |\n"
-            )
-        print("Ranking by the summary figure (alarms on time; mean avoided share over 0.3-10/h, 95 % interval):\n")
-        ranked = sorted(reports, key=lambda r: -(r["summary"][r["egos"][0]]["0.0"]["avoided_share"] or -1))
-        for rep in ranked:
-            s = rep["summary"][rep["egos"][0]]["0.0"]
-            print(f"- {rep['model']}: {_pct(s['avoided_share'])} [{_interval(s['ci95'])}]")
-        print("\nEpisodes needed to tell each pair apart (x this run's; 1: told apart now):\n")
-        for i, first in enumerate(ranked):
-            for second in ranked[i + 1 :]:
-                factor = episodes_to_separate(*(r["summary"][r["egos"][0]]["0.0"] for r in (first, second)))
-                shown = "n/a" if factor is None else f"{factor:.1f}x"
-                print(f"- {first['model']} / {second['model']}: {shown}")
+        print_reports(reports)
         print(f"\noutputs in {out}")
     if not args.no_rules:
         compare_rules(Setup(preset, tuple(detectors)), args)

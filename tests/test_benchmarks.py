@@ -61,15 +61,21 @@ def test_the_reconstruction_split_by_neighbours_adds_up_to_the_runs_reconstructi
     assert set(np.unique(e["others"])) <= set(range(val.n_slots)) and len(np.unique(e["others"])) > 1
 
 
-def test_the_episodes_needed_to_tell_two_summary_figures_apart(monkeypatch):
+def test_the_closed_loop_benchmark_reports_a_saved_run_again(tmp_path, monkeypatch, capsys, closed_loop_sizes):
+    from saber_sim.cli import main as cli
+
+    loop = ["closed-loop", "--model", "cvm", "--preset", "tiny", "--behaviours", "wrong_way", "--episodes", "1"]
+    out = tmp_path / "cl"
+    assert cli([*argv_loop(loop, closed_loop_sizes, tmp_path / "cache", out), "--alarm-delay", "0", "1"]) == 0
     module = _load(next(p for p in BENCHMARKS if p.stem == "closed_loop"), monkeypatch)
-    fig = lambda share, low, high: {"avoided_share": share, "ci95": [low, high]}  # noqa: E731
-    assert module.episodes_to_separate(fig(0.7, 0.6, 0.8), fig(0.3, 0.2, 0.4)) == 1.0  # intervals apart
-    # half-widths 0.2 + 0.2 over a gap of 0.2: the intervals must halve, which takes 4x the episodes
-    assert module.episodes_to_separate(fig(0.5, 0.3, 0.7), fig(0.3, 0.1, 0.5)) == pytest.approx(4.0)
-    assert module.episodes_to_separate(fig(0.3, 0.1, 0.5), fig(0.5, 0.3, 0.7)) == pytest.approx(4.0)
-    assert module.episodes_to_separate(fig(0.4, 0.2, 0.6), fig(0.4, 0.3, 0.5)) is None  # equal figures
-    assert module.episodes_to_separate(fig(0.4, 0.2, 0.6), {"avoided_share": None, "ci95": None}) is None
+    monkeypatch.setattr("sys.argv", ["closed_loop.py", "--from", str(out)])
+    module.main()
+    printed = capsys.readouterr().out
+    assert "## Closed loop: cvm on tiny" in printed and "Targets (cvm)" in printed
+    assert "| delayed alarms lower, paired difference beyond its interval | 0 s minus 1 s:" in printed
+    monkeypatch.setattr("sys.argv", ["closed_loop.py", "--from", str(tmp_path / "cache")])
+    with pytest.raises(UserError, match="holds no closed-loop report .*: give the OUT folder of a closed-loop run"):
+        module.main()
 
 
 def test_detection_writes_the_rule_a_closed_loop_run_of_the_same_cache_writes(

@@ -22,10 +22,10 @@ from saber_sim.data.presets import MAAD_CLASSES, customise, get_preset
 from saber_sim.models.cvm import CVM
 from saber_sim.online import AnomalyScoreWrapper
 from saber_sim.online.alarms import AlarmRule
-from saber_sim.online.closed_loop import closed_loop_compare, closed_loop_eval
+from saber_sim.online.closed_loop import closed_loop_compare, closed_loop_eval, summary
 from saber_sim.online.closed_loop.drive import Setup, drive, recorder_of
 from saber_sim.online.closed_loop.episodes import plan
-from saber_sim.online.closed_loop.report import OUTPUTS, closed_loop_markdown
+from saber_sim.online.closed_loop.report import OUTPUTS, closed_loop_markdown, comparison_markdown
 from saber_sim.online.closed_loop.warnings import WARNINGS, Alarms, Oracle, Unwarned, oracle_warning
 from saber_sim.scoring import score_table
 
@@ -548,6 +548,10 @@ def test_a_delayed_alarm_raises_the_warned_egos_delay_by_exactly_the_delay():
     assert steps[0] is not None and steps[5] == steps[0] + 5 and steps[10] == steps[0] + 10
     report = closed_loop_eval(CVM(), get_preset("tiny"), **{**TINY, "behaviours": ("wrong_way",)}, alarm_delays=(0, 1))
     assert set(report["summary"]["reactive"]) == {"0.0", "1.0"}
+    (check,) = report["delay_check"]["reactive"]
+    assert (check["earlier_s"], check["later_s"]) == (0.0, 1.0)
+    saved = json.loads(json.dumps(report))  # a saved report gives the figures of the run that wrote it
+    assert summary.delay_check(saved, "reactive") == report["delay_check"]["reactive"]
 
 
 def test_several_detectors_in_one_run_give_each_detectors_results_alone(tiny_reports):
@@ -557,6 +561,8 @@ def test_several_detectors_in_one_run_give_each_detectors_results_alone(tiny_rep
     both = closed_loop_compare([CVM(), slow], preset, **TINY)
     alone = [tiny_reports[0], closed_loop_compare([slow], preset, **TINY)[0]]  # CVM alone: the fixture's run
     assert json.dumps(both, sort_keys=True) == json.dumps(alone, sort_keys=True)
+    ranking = comparison_markdown(both)
+    assert ranking.count("| cvm | ") == 2 and "| cvm minus cvm | " in ranking
 
 
 def test_cached_drives_give_the_fresh_results_and_a_stale_or_foreign_cache_is_refused(tmp_path):

@@ -49,6 +49,10 @@ Definitions (dt the policy step [s]):
   None where the oracle avoids none.
 * **summary**: the mean avoided share over the budgets from 0.3 to 10 per hour, with a 95 %
   bootstrap interval over the anomaly episodes (the same resample for the three drives of each).
+* **delay check**: per ego, the summary with its alarms on time minus the summary with them late,
+  for each consecutive pair of ``alarm_delays``, with the 95 % interval of that paired difference
+  (:mod:`~saber_sim.online.closed_loop.summary`): a figure that credits timeliness falls with
+  every delay, beyond the interval.
 """
 
 from __future__ import annotations
@@ -75,7 +79,8 @@ from saber_sim.online.closed_loop.cache import (
 from saber_sim.online.closed_loop.drive import BACKGROUND_VEHICLES, AlarmDrive, Drive, Setup, run_drives
 from saber_sim.online.closed_loop.episodes import ONSET, Episode, plan
 from saber_sim.online.closed_loop.measures import calibrate_rules, first_warned_step, scores_until
-from saber_sim.online.closed_loop.report import SUMMARY_BUDGETS, build_report
+from saber_sim.online.closed_loop.report import build_report
+from saber_sim.online.closed_loop.summary import SUMMARY_BUDGETS
 from saber_sim.util.atomic import atomic_dir, check_output_dir
 from saber_sim.util.errors import UserError
 from saber_sim.util.limits import check_plan

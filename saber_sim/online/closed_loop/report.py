@@ -16,7 +16,17 @@ import numpy as np
 from saber_sim.online.alarms import MIN_EVENTS, AlarmRule
 from saber_sim.online.closed_loop.drive import Drive, Setup
 from saber_sim.online.closed_loop.measures import alarms_raised, detections, hours_of
+from saber_sim.online.closed_loop.summary import (
+    SUMMARY_BUDGETS,
+    compare,
+    crashes,
+    delay_check,
+    episodes_to_separate,
+    figure,
+    resampled,
+)
 from saber_sim.util.atomic import Outputs, atomic_dir, check_output_dir, write_text
+from saber_sim.util.errors import UserError
 from saber_sim.util.figures import new_figure, save_figure
 from saber_sim.util.jsonable import plain
 
@@ -24,8 +34,6 @@ FORMAT = "saber-sim-closed-loop-v3"
 DANGER_COLLISIONS = 0.25  #: a class is dangerous when the unwarned ego collides in at least this share
 DANGER_TTC = 0.5  #: or its min TTC is below 1 s in at least this share of the drives
 AVOIDABLE = 1 / 3  #: a dangerous class is avoidable when the oracle collides at most this share as often
-SUMMARY_BUDGETS = (0.3, 10.0)  #: [1/h] the budgets whose avoided shares the summary figure averages
-BOOTSTRAP = 1000  #: resamples of the anomaly episodes for the summary figure's 95 % interval
 LINE_STYLES = ("-", "--", ":", "-.")  #: the safety curve's line per alarm delay, in order
 OUTPUTS = ("closed_loop.json", "closed_loop.md", "alarm.json", "operating_curve.png", "safety_curve.png")
 
@@ -79,7 +87,6 @@ def build_report(
     overall = _class_summary(drives, egos, rate, first, rule, dt, which, None)
     dangerous = [b for b, c in classes.items() if _dangerous(c[egos[0]]["unwarned"])]
     budgets = [r for r in sorted(rules) if rules[r] is not None and SUMMARY_BUDGETS[0] <= r <= SUMMARY_BUDGETS[1]]
-    summary = {name: {str(d): _summary(drives, name, d, budgets, seed) for d in delays} for name in egos}
     episodes = [
         d.to_json() | {"ego": name, "warning": warning}
         for name in egos
@@ -92,6 +99,8 @@ def build_report(
         for r, run in sorted(drives["alarms"][name][delay].items())
         for d in run
     ]
+    report = {"seed": seed, "egos": egos, "alarm_delays_s": delays, "summary_budgets": budgets, "episodes": episodes}
+    summary = {name: _summary(report, name) for name in egos}
     return plain(
         {
             "format": FORMAT,
@@ -113,6 +122,7 @@ def build_report(
             "operating_curve": curve,
             "summary_budgets": budgets,
             "summary": summary,
+            "delay_check": {name: delay_check(report, name) for name in egos},
             "classes": classes,
             "overall": overall,
             "avoided_share": overall[egos[0]]["avoided_share"],
@@ -206,29 +216,11 @@ def _dangerous(unwarned: dict) -> bool:
     return endangered(unwarned["collision_rate"], unwarned["ttc_below_1"])
 
 
-def _summary(drives: Mapping, name: str, delay: float, budgets: Sequence[float], seed: int) -> dict:
-    """The mean over ``budgets`` of the avoided share, with a 95 % bootstrap interval over anomaly episodes."""
-    unwarned = np.array([d.crashed for d in drives["unwarned"][name]], float)
-    oracle = np.array([d.crashed for d in drives["oracle"][name]], float)
-    warned = np.array([[d.crashed for d in drives["alarms"][name][delay][r]] for r in budgets], float)
-    if not budgets or not len(unwarned):
-        return {"avoided_share": None, "ci95": None, "budgets": list(budgets)}
-    rng = np.random.default_rng([seed, BOOTSTRAP])
-    samples = [_mean_avoided(unwarned, oracle, warned, np.arange(len(unwarned)))]
-    samples += [
-        _mean_avoided(unwarned, oracle, warned, rng.integers(len(unwarned), size=len(unwarned)))
-        for _ in range(BOOTSTRAP)
-    ]
-    point, rest = samples[0], np.array([s for s in samples[1:] if s is not None], float)
-    ci = [float(np.quantile(rest, 0.025)), float(np.quantile(rest, 0.975))] if len(rest) else None
-    return {"avoided_share": point, "ci95": ci, "budgets": list(budgets)}
-
-
-def _mean_avoided(unwarned: np.ndarray, oracle: np.ndarray, warned: np.ndarray, idx: np.ndarray) -> float | None:
-    p, o = unwarned[idx].mean(), oracle[idx].mean()
-    if p - o <= 0:
-        return None
-    return float(np.mean((p - warned[:, idx].mean(axis=1)) / (p - o)))
+def _summary(report: Mapping, ego: str) -> dict:
+    """Per alarm delay, the summary figure of ``ego`` (:mod:`saber_sim.online.closed_loop.summary`)."""
+    delays = report["alarm_delays_s"]
+    samples = resampled([crashes(report, ego, d) for d in delays], report["seed"])
+    return {str(d): {**figure(samples[:, i]), "budgets": list(report["summary_budgets"])} for i, d in enumerate(delays)}
 
 
 # -- Markdown ---------------------------------------------------------------------------------
@@ -287,6 +279,29 @@ def closed_loop_markdown(report: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def comparison_markdown(reports: Sequence[dict]) -> str:
+    """The detectors of one comparison ranked by their summary figures (alarms on time), then every pair's paired
+    difference on the same episodes with how many times the episodes would tell the pair apart."""
+    ranked = sorted(reports, key=lambda r: -(r["summary"][r["egos"][0]]["0.0"]["avoided_share"] or -1))
+    lines = ["## Ranking by the summary figure (alarms on time)\n", "| model | summary [%] (95 % interval) |"]
+    lines.append("|---|---|")
+    for rep in ranked:
+        s = rep["summary"][rep["egos"][0]]["0.0"]
+        lines.append(f"| {rep['model']} | {_pct(s['avoided_share'])} ({_interval(s['ci95'])}) |")
+    lines += [
+        "",
+        "| pair | difference [points] (95 % interval, paired) | apart | episodes to tell apart [x this run's] |",
+        "|---|---|---|---|",
+    ]
+    for c in compare(ranked):
+        factor = episodes_to_separate(c)
+        lines.append(
+            f"| {c['first']} minus {c['second']} | {_pct(c['difference'])} ({_interval(c['ci95'])}) | "
+            f"{'yes' if c['apart'] else 'no'} | {'n/a' if factor is None else f'{factor:.1f}'} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
 def _summary_line(report: dict) -> str:
     lo, hi = (report["summary_budgets"] or [None])[0], (report["summary_budgets"] or [None])[-1]
     parts = []
@@ -296,7 +311,18 @@ def _summary_line(report: dict) -> str:
             interval = f" (95 % interval {_pct(ci[0])}-{_pct(ci[1])})" if ci else ""
             parts.append(f"{name}, alarms {float(delay):g} s late: {_pct(s['avoided_share'])} %{interval}")
     span = f"{lo:g}-{hi:g} per hour" if lo is not None else "no budget"
-    return f"Mean avoided share over the budgets {span}: " + "; ".join(parts) + ".\n"
+    checks = [
+        f"{name}, {c['earlier_s']:g} s minus {c['later_s']:g} s late: {_pct(c['difference'])} points "
+        f"(95 % interval {_interval(c['ci95'])}{', lower when late' if c['apart'] and c['ci95'][0] > 0 else ''})"
+        for name, pairs in report.get("delay_check", {}).items()
+        for c in pairs
+    ]
+    check = f"Paired differences of the summary: {'; '.join(checks)}.\n" if checks else ""
+    return f"Mean avoided share over the budgets {span}: " + "; ".join(parts) + ".\n" + ("\n" + check if check else "")
+
+
+def _interval(ci: Sequence[float] | None) -> str:
+    return "n/a" if ci is None else f"{_pct(ci[0])}-{_pct(ci[1])}"
 
 
 def _by_class_lines(report: dict) -> list[str]:
@@ -381,7 +407,10 @@ def write_files(reports: Sequence[dict], folder: str | os.PathLike) -> list[Path
     doc = reports[0] if one else {"format": FORMAT, "reports": list(reports)}
     files = [
         write_text(folder / "closed_loop.json", json.dumps(doc, indent=2, allow_nan=False) + "\n"),
-        write_text(folder / "closed_loop.md", "\n".join(closed_loop_markdown(r) for r in reports)),
+        write_text(
+            folder / "closed_loop.md",
+            "\n".join([*map(closed_loop_markdown, reports), *([] if one else [comparison_markdown(reports)])]),
+        ),
         plot_operating_curve(reports, folder / "operating_curve.png"),
         plot_safety_curve(reports, folder / "safety_curve.png"),
     ]
@@ -415,6 +444,18 @@ def write_outputs(
     with atomic_dir(check_out(out, overwrite, inputs)) as tmp:
         write_files(reports, tmp)
     return Path(out)
+
+
+def read_reports(folder: str | os.PathLike) -> list[dict]:
+    """The reports of a closed-loop output folder written by :func:`write_files`, one per detector."""
+    folder = Path(folder)
+    if not is_closed_loop_output(folder):
+        raise UserError(
+            f"{folder} holds no closed-loop report of format {FORMAT}: give the OUT folder of a closed-loop run "
+            "of this version"
+        )
+    doc = json.loads((folder / "closed_loop.json").read_text())
+    return list(doc["reports"]) if "reports" in doc else [doc]
 
 
 def is_closed_loop_output(folder: Path) -> bool:
