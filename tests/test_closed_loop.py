@@ -6,6 +6,7 @@ import copy
 import json
 import re
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -23,6 +24,7 @@ from saber_sim.models.cvm import CVM
 from saber_sim.online import AnomalyScoreWrapper
 from saber_sim.online.alarms import AlarmRule
 from saber_sim.online.closed_loop import closed_loop_compare, closed_loop_eval, summary
+from saber_sim.online.closed_loop.cache import source_files
 from saber_sim.online.closed_loop.drive import Setup, drive, recorder_of
 from saber_sim.online.closed_loop.episodes import plan
 from saber_sim.online.closed_loop.report import OUTPUTS, closed_loop_markdown, comparison_markdown
@@ -582,6 +584,13 @@ def test_cached_drives_give_the_fresh_results_and_a_stale_or_foreign_cache_is_re
     with pytest.raises(ValueError, match="is not a saber-sim drive cache"):
         closed_loop_eval(CVM(), preset, **kw, cache=mine)
     assert (mine / "notes.txt").read_text() == "precious"
+
+
+def test_the_cache_fingerprint_covers_the_simulation_and_not_the_reports():
+    names = {str(p.relative_to(Path(__file__).parents[1])) for p in source_files()}
+    simulation = {"envs/divided_highway.py", "policies/ego.py", "saber_sim/data/recorder.py"}
+    assert simulation | {"saber_sim/online/safety.py", "saber_sim/online/closed_loop/drive.py"} <= names
+    assert not names & {"saber_sim/online/closed_loop/report.py", "saber_sim/online/closed_loop/summary.py"}
 
 
 def test_runs_of_different_presets_are_not_compared(tiny_dataset, tmp_path, capsys):

@@ -24,8 +24,10 @@ from tqdm.auto import tqdm
 
 import envs
 import policies
+import saber_sim
 import saber_sim.data
 from saber_sim import __version__
+from saber_sim.online import safety
 from saber_sim.online.closed_loop.drive import Drive, Setup, scored
 from saber_sim.util.backends import Backend, run_tasks
 from saber_sim.util.errors import UserError, listed
@@ -33,17 +35,27 @@ from saber_sim.util.jsonable import plain
 
 FORMAT = "saber-sim-drive-cache-v1"
 META, DRIVES = "meta.json", "drives.json"
-#: the folders whose source the recorded drives depend on (the simulation, the recorder, the closed loop)
-SOURCES = tuple(Path(p).parent for p in (envs.__file__, policies.__file__, saber_sim.data.__file__, __file__))
+#: the folders whose source the recorded drives depend on (the simulation, the egos, the recorder)
+SOURCE_FOLDERS = tuple(Path(p).parent for p in (envs.__file__, policies.__file__, saber_sim.data.__file__))
+#: and the closed loop's own modules that drive, warn, measure safety and store (not those that only report)
+SOURCE_FILES = tuple(
+    Path(safety.__file__).parent / name
+    for name in ("safety.py", *(f"closed_loop/{m}.py" for m in ("drive", "episodes", "warnings", "cache")))
+)
+
+
+def source_files() -> list[Path]:
+    """Every source file the recorded drives depend on: :data:`SOURCE_FOLDERS` and :data:`SOURCE_FILES`."""
+    return [p for root in SOURCE_FOLDERS for p in sorted(root.rglob("*.py"))] + list(SOURCE_FILES)
 
 
 def code_fingerprint() -> str:
-    """sha256 of the source in :data:`SOURCES`: any change to the simulation makes a new one."""
+    """sha256 of :func:`source_files`: any change to the simulation makes a new one, a change to a report none."""
     digest = hashlib.sha256()
-    for root in SOURCES:
-        for path in sorted(root.rglob("*.py")):
-            digest.update(str(path.relative_to(root.parent)).encode())
-            digest.update(path.read_bytes())
+    root = Path(saber_sim.__file__).parents[1]
+    for path in source_files():
+        digest.update(str(path.relative_to(root)).encode())
+        digest.update(path.read_bytes())
     return digest.hexdigest()
 
 
