@@ -2,14 +2,18 @@
 
     python benchmarks/detection.py --cache DIR --checkpoint RUN [RUN ...] [--model cvm] [--rates 1 10 100]
                                    [--per-regime] [--reference-quantile 0.95] [--alarms OUT [--alarm-rate 1]]
-                                   [--workers 2]
+                                   [--peaks] [--workers 2]
 
 ``DIR`` is a drive cache of ``saber-sim closed-loop --cache DIR`` (its calibration, normal and
 unwarned anomaly drives, for the first ego). Every detector scores the same recorded drives; its
 per-vehicle CUSUM is calibrated on the calibration drives to each budget and its false alarms
 measured on the normal ones (``--per-regime``: also the rules calibrated per driving regime);
 printed per detector and budget: measured false alarms per hour,
-detected share of the anomaly episodes and mean delay, then the detected share of every class.
+detected share of the anomaly episodes and mean delay, then the detected share of every class
+(``--peaks``: then a row of each class's median CUSUM peak within the acting vehicle's labelled
+stretch over the threshold, and the share of its episodes whose statistic still rises at the
+stretch's last step: a class near 1 and rising is cut short by its label, not hidden in normal
+driving).
 No ego is driven: the figures are those of the closed loop's operating curve, at a fraction of
 its cost, for choosing scores and rules on a development stream (give the cache of another
 ``--seed`` than the one the figures are reported on). ``--alarms OUT`` writes every detector's rule
@@ -27,14 +31,15 @@ from pathlib import Path
 
 import numpy as np
 
+from policies.behaviour import NORMAL
 from saber_sim.cli import run_reporting_errors
 from saber_sim.data.presets import preset_from_config
 from saber_sim.models.base import Detector, checkpoint_path
-from saber_sim.online.alarms import REFERENCE_QUANTILE, AlarmRule, check_reference_quantile
+from saber_sim.online.alarms import REFERENCE_QUANTILE, AlarmRule, check_reference_quantile, cusum
 from saber_sim.online.closed_loop import FALSE_ALARMS_PER_HOUR
 from saber_sim.online.closed_loop.cache import code_fingerprint, read_records, score_cached, table_files
 from saber_sim.online.closed_loop.drive import Setup
-from saber_sim.online.closed_loop.measures import alarms_raised, calibrate_rules, detections, hours_of
+from saber_sim.online.closed_loop.measures import alarms_raised, calibrate_rules, detections, hours_of, streams
 from saber_sim.runs import detectors_and_preset
 from saber_sim.util.errors import UserError
 
@@ -54,6 +59,9 @@ def main() -> None:
     )
     ap.add_argument("--alarms", type=Path, help="write each detector's rule at --alarm-rate to this folder")
     ap.add_argument("--alarm-rate", type=float, default=FALSE_ALARMS_PER_HOUR, help="[1/h] the budget of --alarms")
+    ap.add_argument(
+        "--peaks", action="store_true", help="also each class's CUSUM peak in its labelled stretch over the threshold"
+    )
     ap.add_argument("--workers", type=int, default=2)
     args = ap.parse_args()
     check_reference_quantile(args.reference_quantile)
@@ -117,6 +125,28 @@ def main() -> None:
                 f"| {name} | {rate:g} | {fa:.1f} | {100 * len(hits) / max(len(started), 1):.1f} | "
                 f"{np.mean(hits) if hits else float('nan'):.2f} | " + " | ".join(by_class) + " |"
             )
+            if args.peaks:
+                peaks = [label_peak(d, rule, which) for d, _ in started]
+                cells = [_peak_cell([p for (d, _), p in zip(started, peaks) if d.behaviour == b]) for b in behaviours]
+                head = f"| {name}: peak / threshold, rising at the end [%] | {rate:g} | | | | "
+                print(head + " | ".join(cells) + " |")
+
+
+def label_peak(drive, rule: AlarmRule, which: int) -> tuple[float, bool]:
+    """The acting vehicle's CUSUM peak within its labelled stretch over ``rule``'s threshold, and whether the
+    statistic peaks at the stretch's last step (still rising when the label ends)."""
+    scores, labels, regimes = streams([drive], which, acting_only=True)
+    steps = np.flatnonzero((labels[0] != NORMAL) & (labels[0] >= 0)) if len(scores) else []
+    if not len(steps):
+        return float("nan"), False
+    S = cusum(rule.excess(scores, regimes), 0.0)[0][steps[0] : steps[-1] + 1]
+    return float(S.max() / rule.threshold), bool(S.argmax() == len(S) - 1)
+
+
+def _peak_cell(peaks: list[tuple[float, bool]]) -> str:
+    if not peaks:
+        return "n/a"
+    return f"{np.nanmedian([p for p, _ in peaks]):.2f}, {100 * np.mean([end for _, end in peaks]):.0f}"
 
 
 def rule_path(folder: Path, which: int, detector: Detector) -> Path:

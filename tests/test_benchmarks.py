@@ -89,10 +89,13 @@ def test_detection_writes_the_rule_a_closed_loop_run_of_the_same_cache_writes(
     assert cli(argv_loop(loop, closed_loop_sizes, cache, out)) == 0
     module = _load(next(p for p in BENCHMARKS if p.stem == "detection"), monkeypatch)
     argv = ["detection.py", "--cache", str(cache), "--model", "cvm", "--rates", "600", "--workers", "1"]
-    monkeypatch.setattr("sys.argv", [*argv, "--alarms", str(tmp_path / "rules"), "--alarm-rate", "600"])
+    monkeypatch.setattr("sys.argv", [*argv, "--alarms", str(tmp_path / "rules"), "--alarm-rate", "600", "--peaks"])
     module.main()
     printed = capsys.readouterr()
     assert "| cvm | 600 |" in printed.out and "warning" not in printed.err
+    (peaks,) = [line for line in printed.out.splitlines() if "peak / threshold" in line]
+    ratio, rising = peaks.split("|")[-2].split(",")  # the one class: its median peak over the threshold, % rising
+    assert float(ratio) > 0 and 0 <= float(rising) <= 100
     written = tmp_path / "rules" / "alarm-0-cvm.json"
     assert written.read_text() == (out / "alarm.json").read_text()
     with pytest.raises(UserError, match="alarm-0-cvm.json exists; give another --alarms folder"):
