@@ -2,7 +2,8 @@
 
     python benchmarks/closed_loop.py --checkpoint RUN [RUN ...] [--episodes 20] [--calibration-hours 10]
                                      [--normal-hours 2] [--false-alarms-per-hour 1] [--delays 0 1 2]
-                                     [--workers 2] [--cache out/closed_loop_cache] [--out out/closed_loop_benchmark]
+                                     [--spike-share 0] [--workers 2] [--cache out/closed_loop_cache]
+                                     [--out out/closed_loop_benchmark]
                                      [--rules-only] [--rules-calibration-hours 3] [--rules-episodes 10]
     python benchmarks/closed_loop.py --from OUT
 
@@ -41,7 +42,7 @@ import numpy as np
 from policies.ego import ReactiveEgo
 from saber_sim.cli import run_reporting_errors
 from saber_sim.data.presets import MAAD_CLASSES
-from saber_sim.online.alarms import calibrate, check_rate
+from saber_sim.online.alarms import calibrate, check_rate, check_spike_share
 from saber_sim.online.closed_loop import RATES, closed_loop_compare, summary
 from saber_sim.online.closed_loop.drive import Setup, run_drives
 from saber_sim.online.closed_loop.episodes import plan
@@ -204,6 +205,7 @@ def main() -> None:
     ap.add_argument("--normal-hours", type=float, default=2.0)
     ap.add_argument("--false-alarms-per-hour", type=float, default=1.0)
     ap.add_argument("--delays", type=float, nargs="+", default=[0.0, 1.0, 2.0], help="[s] alarm delays compared")
+    ap.add_argument("--spike-share", type=float, default=0.0, help="the share of each budget a spike limit may spend")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--cache", help="drive cache folder (reused by later runs of the same settings)")
@@ -218,6 +220,7 @@ def main() -> None:
         print_reports(read_reports(args.saved))
         return
     check_rate(args.false_alarms_per_hour)
+    check_spike_share(args.spike_share)
     detectors, preset = detectors_and_preset(args.checkpoint, ["cvm"])
     if not args.rules_only:
         start = time.perf_counter()
@@ -231,6 +234,7 @@ def main() -> None:
             normal_hours=args.normal_hours,
             seed=args.seed,
             rates=RATES,
+            spike_share=args.spike_share,
             alarm_delays=args.delays,
             workers=args.workers,
             progress=True,

@@ -1,7 +1,8 @@
 """Detection at low false-alarm budgets, on recorded closed-loop drives: detectors and their ablations side by side.
 
     python benchmarks/detection.py --cache DIR --checkpoint RUN [RUN ...] [--model cvm] [--rates 1 10 100]
-                                   [--per-regime] [--reference-quantile 0.95] [--alarms OUT [--alarm-rate 1]]
+                                   [--per-regime] [--reference-quantile 0.95] [--spike-share 0]
+                                   [--alarms OUT [--alarm-rate 1]]
                                    [--peaks] [--workers 2]
 
 ``DIR`` is a drive cache of ``saber-sim closed-loop --cache DIR`` (its calibration, normal and
@@ -35,7 +36,7 @@ from policies.behaviour import NORMAL
 from saber_sim.cli import run_reporting_errors
 from saber_sim.data.presets import preset_from_config
 from saber_sim.models.base import Detector, checkpoint_path
-from saber_sim.online.alarms import REFERENCE_QUANTILE, AlarmRule, check_reference_quantile, cusum
+from saber_sim.online.alarms import REFERENCE_QUANTILE, AlarmRule, check_reference_quantile, check_spike_share, cusum
 from saber_sim.online.closed_loop import FALSE_ALARMS_PER_HOUR
 from saber_sim.online.closed_loop.cache import code_fingerprint, read_records, score_cached, table_files
 from saber_sim.online.closed_loop.drive import Setup
@@ -57,6 +58,7 @@ def main() -> None:
         default=REFERENCE_QUANTILE,
         help="the quantile of normal scores each CUSUM step subtracts",
     )
+    ap.add_argument("--spike-share", type=float, default=0.0, help="the share of each budget a spike limit may spend")
     ap.add_argument("--alarms", type=Path, help="write each detector's rule at --alarm-rate to this folder")
     ap.add_argument("--alarm-rate", type=float, default=FALSE_ALARMS_PER_HOUR, help="[1/h] the budget of --alarms")
     ap.add_argument(
@@ -65,6 +67,7 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=2)
     args = ap.parse_args()
     check_reference_quantile(args.reference_quantile)
+    check_spike_share(args.spike_share)
     rates = sorted({*args.rates, args.alarm_rate} if args.alarms else set(args.rates))
     cache = Path(args.cache)
     meta = json.loads((cache / "meta.json").read_text())
@@ -105,7 +108,15 @@ def main() -> None:
     for which, per_regime in variants:
         det = detectors[which]
         rules = calibrate_rules(
-            setup, which, drives["calibration"], rates, meta["seed"], behaviours, per_regime, args.reference_quantile
+            setup,
+            which,
+            drives["calibration"],
+            rates,
+            meta["seed"],
+            behaviours,
+            per_regime,
+            args.reference_quantile,
+            args.spike_share,
         )
         if args.alarms and per_regime == args.per_regime:
             save_rule(rules[args.alarm_rate], rule_path(args.alarms, which, det), args.alarm_rate)
@@ -140,7 +151,8 @@ def label_peak(drive, rule: AlarmRule, which: int) -> tuple[float, bool]:
     if not len(steps):
         return float("nan"), False
     S = cusum(rule.excess(scores, regimes), 0.0)[0][steps[0] : steps[-1] + 1]
-    return float(S.max() / rule.threshold), bool(S.argmax() == len(S) - 1)
+    ratio = S.max() / rule.threshold if rule.threshold > 0 else np.inf  # a zero threshold: every excess alarms
+    return float(ratio), bool(S.argmax() == len(S) - 1)
 
 
 def _peak_cell(peaks: list[tuple[float, bool]]) -> str:

@@ -117,3 +117,67 @@ def test_a_rule_round_trips_and_refuses_another_detector(tmp_path):
             AlarmRule.load(tmp_path / "bad.json")
     with pytest.raises(FileNotFoundError, match="no alarm rule at"):
         AlarmRule.load(tmp_path / "missing.json")
+
+
+def _spiky_and_drifting(seed: int = 0) -> tuple[np.ndarray, float]:
+    """40 h of streams with slow drifts (6 per hour: the CUSUM's tail) and brief spikes (2 per hour)."""
+    rng = np.random.default_rng(seed)
+    steps_per_hour, hours = 3600 * 5, 40.0
+    n = int(hours * steps_per_hour)
+    s = rng.normal(0.0, 0.1, n)
+    starts = np.sort(rng.choice(np.arange(100, n - 100, 300), size=320, replace=False))
+    for i, b in enumerate(starts):
+        if i % 4:  # three in four: a drift of 80 steps at +0.5
+            s[b : b + 80] += 0.5
+        else:  # one in four: a single step at +3
+            s[b] += 3.0
+    return s.reshape(200, -1), hours
+
+
+def test_a_spike_limit_catches_a_brief_event_the_cusum_misses_within_the_same_budget():
+    streams, hours = _spiky_and_drifting()
+    plain = calibrate(streams, hours, 6.0, reference=0.3)
+    rule = calibrate(streams, hours, 6.0, reference=0.3, spike_share=0.25)
+    assert plain.spike is None and "spike_share" not in plain.calibration and "spike" not in plain.to_dict()
+    assert rule.spike is not None and rule.calibration["spike_share"] == 0.25
+    allowed = int(6.0 * hours)
+    assert rule.count(streams) <= allowed and rule.count(streams) >= 0.9 * allowed  # the budget holds, and is used
+    x = streams - rule.reference
+    spikes = excursion_peaks(cusum(x, 0.0), x) > rule.spike
+    assert spikes.sum() <= 0.25 * allowed  # single steps of normal driving spend at most their share
+    assert rule.calibration["measured_rate"] == pytest.approx(rule.count(streams) / hours)
+    event = np.zeros((1, 30))
+    event[0, 10] = rule.reference + rule.spike + 0.01  # one step above the limit, below either CUSUM threshold
+    assert rule.spike + 0.01 < min(plain.threshold, rule.threshold)
+    assert rule.in_alarm(event)[0, 10] and not plain.in_alarm(event).any()
+    assert rule.count(event) == 1 and alarm_state(cusum(event - rule.reference, 0.0), rule.threshold)[0].sum() == 0
+
+
+def test_the_online_monitor_equals_the_offline_rule_with_a_spike_limit():
+    rng = np.random.default_rng(2)
+    scores = rng.gamma(1.0, 1.0, (4, 80))
+    scores[2, 40:45] = np.nan
+    rule = AlarmRule(reference=1.5, threshold=4.0, false_alarms_per_hour=1.0, spike=2.5)
+    on, raised = alarm_state(cusum(scores - 1.5, 0.0), 4.0, scores - 1.5, 2.5)
+    assert (on & ~alarm_state(cusum(scores, 1.5), 4.0)[0]).any()  # the limit adds steps in alarm
+    monitor = AlarmMonitor(rule)
+    for t in range(scores.shape[1]):
+        now = {v: scores[v, t] for v in range(4) if not np.isnan(scores[v, t])}
+        alarmed, new = monitor.update(now)
+        assert alarmed == [v for v in range(4) if on[v, t]]
+        assert new == [v for v in range(4) if raised[v, t]]
+    assert rule.in_alarm(scores).tolist() == on.tolist()
+
+
+def test_a_spike_limit_round_trips_and_bad_ones_are_refused(tmp_path):
+    rule = AlarmRule(1.0, 2.0, 1.0, {"spike_share": 0.25}, spike=3.0)
+    assert AlarmRule.load(rule.save(tmp_path / "alarm.json")) == rule
+    for bad in (float("nan"), "high", float("inf")):
+        with pytest.raises(ValueError, match="spike limit must be a finite number or null"):
+            AlarmRule(1.0, 2.0, 1.0, spike=bad)
+    for share in (-0.1, 1.0, float("nan"), "a"):
+        with pytest.raises(ValueError, match=r"spike_share must lie in \[0, 1\)"):
+            calibrate(np.zeros((1, 100_000)), 10.0, 1.0, spike_share=share)
+    (tmp_path / "bad.json").write_text(json.dumps({**rule.to_dict(), "calibration": {"spike_share": 2}}))
+    with pytest.raises(ValueError, match="calibration field 'spike_share' must be a number in"):
+        AlarmRule.load(tmp_path / "bad.json")

@@ -111,6 +111,15 @@ def test_detection_writes_the_rule_a_closed_loop_run_of_the_same_cache_writes(
     low = json.loads(written.read_text())
     assert high["calibration"]["reference_quantile"] == 0.98 and low["calibration"]["reference_quantile"] == 0.95
     assert high["reference"] > low["reference"]
+    # a spike limit: the same rule from both, its share recorded, the budget kept
+    assert cli([*argv_loop(loop, closed_loop_sizes, cache, tmp_path / "clspike"), "--spike-share", "0.5"]) == 0
+    spike_args = ["--spike-share", "0.5", "--alarms", str(tmp_path / "rs"), "--alarm-rate", "600"]
+    monkeypatch.setattr("sys.argv", [*argv, *spike_args])
+    module.main()
+    spiky = json.loads((tmp_path / "rs" / "alarm-0-cvm.json").read_text())
+    assert spiky == json.loads((tmp_path / "clspike" / "alarm.json").read_text())
+    assert spiky["calibration"]["spike_share"] == 0.5 and "spike" in spiky and "spike" not in low
+    assert spiky["calibration"]["alarms"] <= 600 * spiky["calibration"]["hours"]  # within the budget
     meta = json.loads((cache / "meta.json").read_text())
     (cache / "meta.json").write_text(json.dumps({**meta, "code": "0" * 64}))  # recorded by other simulation code
     monkeypatch.setattr("sys.argv", argv)

@@ -528,6 +528,8 @@ def test_an_ego_plug_in_drives_beside_the_reactive_ego(ego_plugins, capsys):
         (("--alarm-delay", "0.1"), "not a whole number of 0.2 s policy steps"),
         (("--reference-quantile", "1"), "--reference-quantile must lie between 0 and 1, got 1.0"),
         (("--reference-quantile", "nan"), "--reference-quantile must lie between 0 and 1, got nan"),
+        (("--spike-share", "1"), r"--spike-share must lie in \[0, 1\) \(0: no spike limit\), got 1.0"),
+        (("--spike-share", "-0.5"), r"--spike-share must lie in \[0, 1\)"),
     ],
 )
 def test_bad_egos_and_delays_are_one_line_errors(ego_plugins, capsys, args, message):

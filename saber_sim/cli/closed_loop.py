@@ -14,6 +14,7 @@ BUDGET_FLAGS = (
     "--normal-hours",
     "--one-reference",
     "--reference-quantile",
+    "--spike-share",
 )
 
 PLAIN_EGOS = ("reactive", "passive")  # the built-in egos, by name; any other --ego is a plug-in spec
@@ -58,12 +59,18 @@ def add_budget_flags(p, when: str = "") -> None:
         type=float,
         help=f"{when}the quantile of normal scores each CUSUM step subtracts (default: {REFERENCE_QUANTILE:g})",
     )
+    p.add_argument(
+        "--spike-share",
+        type=float,
+        help=f"{when}the share of each budget a spike limit may spend: a vehicle is also in alarm at a step whose "
+        "own excess is above it (default: 0, none)",
+    )
 
 
 def budget_of(args, alarm=None) -> dict[str, float | bool]:
     """The budget flags' values (keywords of ``closed_loop_eval``), the library's defaults where not given; the
     alarm budget of an ``alarm`` rule given instead of calibrated, which the egos are run at."""
-    from saber_sim.online.alarms import REFERENCE_QUANTILE, check_reference_quantile
+    from saber_sim.online.alarms import REFERENCE_QUANTILE, check_reference_quantile, check_spike_share
     from saber_sim.online.closed_loop import CALIBRATION_HOURS, FALSE_ALARMS_PER_HOUR, NORMAL_HOURS, PER_REGIME
 
     rate = args.false_alarms_per_hour if alarm is None else alarm.false_alarms_per_hour
@@ -72,7 +79,9 @@ def budget_of(args, alarm=None) -> dict[str, float | bool]:
     keys = ("false_alarms_per_hour", "calibration_hours", "normal_hours")
     out = {key: default if value is None else value for key, value, default in zip(keys, given, defaults)}
     q = REFERENCE_QUANTILE if args.reference_quantile is None else check_reference_quantile(args.reference_quantile)
-    return {**out, "per_regime": False if args.one_reference else PER_REGIME, "reference_quantile": q}
+    share = 0.0 if args.spike_share is None else check_spike_share(args.spike_share)
+    rule = {"per_regime": False if args.one_reference else PER_REGIME, "reference_quantile": q, "spike_share": share}
+    return {**out, **rule}
 
 
 def add_parser(sub) -> None:

@@ -62,7 +62,7 @@ def run(args) -> int:
         from saber_sim.online.closed_loop.report import CLOSED_LOOP_OUTPUT, closed_loop_files, closed_loop_markdown
 
         budget = budget_of(args)
-        rule_keys = ("per_regime", "reference_quantile")
+        rule_keys = ("per_regime", "reference_quantile", "spike_share")
         check_drives(**{k: v for k, v in budget.items() if k not in rule_keys}, episodes_per_class=args.episodes)
         extra_files, extra_entries = closed_loop_files, CLOSED_LOOP_OUTPUT.entries
         sections["closed_loop"] = partial(_closed_loop_section, **budget, progress=not args.no_progress)

@@ -25,6 +25,14 @@ that one threshold, calibrated as above, holds across regimes. A regime with few
 :data:`MIN_REGIME_STEPS` scored steps of calibration driving cannot be estimated: that is an
 error naming the hours it needs.
 
+Spike limit. A CUSUM that must stay below hours of normal driving needs seconds to cross its
+threshold, and an anomaly whose abnormal stretch is brief is over before it does. A rule with a
+``spike`` limit (combined Shewhart-CUSUM, Lucas 1982) also puts a vehicle in alarm at a step whose
+own excess exceeds ``spike``, whatever its sum; one excursion of ``S`` still raises one alarm.
+Calibrated with ``spike_share``: the limit is set so that at most that share of the budget's
+alarms are raised by single steps of normal driving, and the threshold then so that the two
+together raise at most the budget (0: no limit, the plain CUSUM).
+
 An :class:`AlarmRule` is a small JSON-serialisable object: the wrapper and the closed loop take
 it as an input, and it records what it was calibrated on (detector, its fingerprint, preset,
 hours) so that it is never applied to another detector or preset by mistake.
@@ -65,6 +73,8 @@ class AlarmRule:
     calibration: dict[str, Any] = field(default_factory=dict)  #: detector, fingerprint, preset, hours...
     #: per regime (:data:`saber_sim.features.REGIMES`) its own reference; None: one reference for every step
     references: dict[str, float] | None = None
+    #: one step's excess above which a vehicle is in alarm whatever its sum; None: no spike limit
+    spike: float | None = None
 
     def __post_init__(self) -> None:
         for key in ("reference", "threshold", "false_alarms_per_hour"):
@@ -82,9 +92,15 @@ class AlarmRule:
                 )
             if not all(_positive(v) for v in self.references.values()):
                 raise UserError(f"the alarm rule's references must be numbers > 0, got {self.references!r}")
+        if self.spike is not None and not (_real(self.spike) and math.isfinite(self.spike)):
+            raise UserError(f"the alarm rule's spike limit must be a finite number or null, got {self.spike!r}")
 
     def to_dict(self) -> dict[str, Any]:
-        return {"format": FORMAT, **asdict(self)}
+        """The rule as a JSON object (``spike`` only where the rule has a spike limit)."""
+        out = {"format": FORMAT, **asdict(self)}
+        if self.spike is None:
+            del out["spike"]
+        return out
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> AlarmRule:
@@ -93,7 +109,7 @@ class AlarmRule:
             raise UserError(f"not a saber-sim alarm rule (a JSON object with a calibration object; got {d!r:.60})")
         if d.get("format") != FORMAT:
             raise UserError(f"not a saber-sim alarm rule (format {d.get('format')!r}, expected {FORMAT!r})")
-        known = {"format", "reference", "threshold", "false_alarms_per_hour", "calibration", "references"}
+        known = {"format", "reference", "threshold", "false_alarms_per_hour", "calibration", "references", "spike"}
         unknown = sorted(set(d) - known)
         if unknown:
             raise UserError(f"unknown fields {unknown}")
@@ -101,7 +117,9 @@ class AlarmRule:
         for key, (ok, expected) in CALIBRATION_FIELDS.items():
             if key in calibration and not ok(calibration[key]):
                 raise UserError(f"calibration field {key!r} must be {expected}, got {calibration[key]!r}")
-        return cls(d["reference"], d["threshold"], d["false_alarms_per_hour"], calibration, d.get("references"))
+        return cls(
+            d["reference"], d["threshold"], d["false_alarms_per_hour"], calibration, d.get("references"), d.get("spike")
+        )
 
     def save(self, path: str | Path) -> Path:
         """Write the rule as JSON, atomically."""
@@ -131,11 +149,13 @@ class AlarmRule:
 
     def in_alarm(self, scores: np.ndarray, regimes: np.ndarray | None = None) -> np.ndarray:
         """``(streams, steps)`` whether each vehicle is in alarm, for scores ``(streams, steps)`` (NaN: unscored)."""
-        return alarm_state(cusum(self.excess(scores, regimes), 0.0), self.threshold)[0]
+        x = self.excess(scores, regimes)
+        return alarm_state(cusum(x, 0.0), self.threshold, x, self.spike)[0]
 
     def count(self, scores: np.ndarray, regimes: np.ndarray | None = None) -> int:
         """Alarms raised over the streams ``scores`` ``(streams, steps)``."""
-        return count_alarms(cusum(self.excess(scores, regimes), 0.0), self.threshold)
+        x = self.excess(scores, regimes)
+        return count_alarms(cusum(x, 0.0), self.threshold, x, self.spike)
 
     def check_for(self, detector, preset_id: str | None = None) -> None:
         """ValueError unless the rule was calibrated for this detector (and preset, when given)."""
@@ -188,12 +208,17 @@ def cusum(scores: np.ndarray, reference: float) -> np.ndarray:
     return out
 
 
-def alarm_state(S: np.ndarray, threshold: float) -> tuple[np.ndarray, np.ndarray]:
-    """``(in_alarm, raised)`` masks ``(streams, steps)``: above the threshold, and the steps an alarm is raised.
+def alarm_state(
+    S: np.ndarray, threshold: float, excess: np.ndarray | None = None, spike: float | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """``(in_alarm, raised)`` masks ``(streams, steps)``: above the threshold (or the step's ``excess`` above
+    ``spike``), and the steps an alarm is raised.
 
     An alarm is raised on entering the state when ``S`` has been 0 since the previous alarm.
     """
     on = S > threshold
+    if spike is not None:
+        on |= np.nan_to_num(excess, nan=-np.inf) > spike
     raised = np.zeros_like(on)
     armed = np.ones(S.shape[0], bool)
     for t in range(S.shape[1]):
@@ -202,18 +227,22 @@ def alarm_state(S: np.ndarray, threshold: float) -> tuple[np.ndarray, np.ndarray
     return on, raised
 
 
-def count_alarms(S: np.ndarray, threshold: float) -> int:
-    """Alarms the streams raise: excursions of ``S`` above 0 whose peak exceeds ``threshold``."""
-    return int(np.sum(excursion_peaks(S) > threshold))
+def count_alarms(S: np.ndarray, threshold: float, excess: np.ndarray | None = None, spike: float | None = None) -> int:
+    """Alarms the streams raise: excursions of ``S`` above 0 whose peak exceeds ``threshold`` (or that hold a step
+    whose ``excess`` exceeds ``spike``)."""
+    over = excursion_peaks(S) > threshold
+    if spike is not None:
+        over |= excursion_peaks(S, excess) > spike
+    return int(np.sum(over))
 
 
-def excursion_peaks(S: np.ndarray) -> np.ndarray:
-    """The peak of every excursion (maximal run of ``S > 0``) of every stream."""
+def excursion_peaks(S: np.ndarray, values: np.ndarray | None = None) -> np.ndarray:
+    """The peak of ``values`` (default ``S``) over every excursion (maximal run of ``S > 0``) of every stream."""
     pos = S > 0
     padded = np.pad(pos, ((0, 0), (1, 1)))
     d = np.diff(padded.astype(np.int8), axis=1)
     starts, ends = np.nonzero(d == 1), np.nonzero(d == -1)
-    flat = S.ravel()
+    flat = (S if values is None else values).ravel()
     width = S.shape[1]
     peaks = [flat[r * width + a : r * width + b].max() for r, a, b in zip(starts[0], starts[1], ends[1])]
     return np.asarray(peaks, float)
@@ -229,6 +258,13 @@ def check_rate(rate: float, name: str = "--false-alarms-per-hour") -> float:
     if not (_real(rate) and math.isfinite(rate) and 0.0 < rate <= MAX_RATE):
         raise UserError(f"{name} must be a number in (0, {MAX_RATE:g}], got {rate}")
     return float(rate)
+
+
+def check_spike_share(share: float, name: str = "--spike-share") -> float:
+    """``share`` as a float, or a UserError naming ``name`` unless it lies in [0, 1)."""
+    if not (_real(share) and 0.0 <= share < 1.0):
+        raise UserError(f"{name} must lie in [0, 1) (0: no spike limit), got {share}; give e.g. 0.25")
+    return float(share)
 
 
 def check_reference_quantile(q: float, name: str = "--reference-quantile") -> float:
@@ -267,6 +303,7 @@ CALIBRATION_FIELDS: dict[str, tuple[Any, str]] = {
     "alarms": (_count, "an integer >= 0"),
     "measured_rate": (lambda x: _real(x) and math.isfinite(x) and x >= 0, "a number >= 0"),
     "reference_quantile": (lambda x: x is None or (_real(x) and 0 < x < 1), "None or a number in (0, 1)"),
+    "spike_share": (lambda x: _real(x) and 0 <= x < 1, "a number in [0, 1)"),
 }
 
 
@@ -279,13 +316,15 @@ def calibrate(
     calibration: Mapping[str, Any] | None = None,
     regimes: np.ndarray | None = None,
     references: Mapping[str, float] | None = None,
+    spike_share: float = 0.0,
 ) -> AlarmRule:
     """The rule that raises at most ``rate`` alarms per hour on normal ``scores`` ``(streams, steps)``.
 
     ``hours`` [h] is how much driving the streams cover; ``reference`` overrides the quantile.
     ``calibration`` (what the streams came from) is stored in the rule with the hours and counts.
     ``regimes`` (each step's regime index): calibrate per regime, with the regimes' own
-    references (``references`` overrides them, as ``reference`` the overall one).
+    references (``references`` overrides them, as ``reference`` the overall one). ``spike_share``: the share
+    of the budget a spike limit may spend (0: none; the module docstring).
     """
     rate = check_rate(rate)
     if hours * rate < MIN_EVENTS:
@@ -303,18 +342,31 @@ def calibrate(
     if regimes is not None and references is None:
         references = regime_references(scores, regimes, hours, reference_quantile)
     rule = AlarmRule(float(reference), 0.0, rate, {}, None if references is None else dict(references))
-    peaks = np.sort(excursion_peaks(cusum(rule.excess(scores, regimes), 0.0)))[::-1]
+    excess = rule.excess(scores, regimes)
+    S = cusum(excess, 0.0)
+    peaks, spikes = excursion_peaks(S), excursion_peaks(S, excess)
     allowed = int(math.floor(rate * hours))
-    threshold = float(peaks[allowed]) if allowed < len(peaks) else 0.0
-    raised = int(np.sum(peaks > threshold))
+    spike = None
+    if check_spike_share(spike_share, "spike_share") > 0:
+        spike = _limit(spikes, math.floor(spike_share * allowed))
+    by_spike = spikes > spike if spike is not None else np.zeros(len(peaks), bool)
+    threshold = _limit(peaks[~by_spike], allowed - int(by_spike.sum()))
+    raised = int(np.sum(by_spike | (peaks > threshold)))
     info = {
         **(calibration or {}),
         "hours": float(hours),
         "alarms": raised,
         "measured_rate": raised / hours,
         "reference_quantile": quantile,
+        **({"spike_share": float(spike_share)} if spike is not None else {}),
     }
-    return AlarmRule(float(reference), threshold, rate, info, rule.references)
+    return AlarmRule(float(reference), threshold, rate, info, rule.references, spike)
+
+
+def _limit(peaks: np.ndarray, allowed: int) -> float:
+    """The lowest limit that at most ``allowed`` of ``peaks`` exceed (0 where there are no more peaks than that)."""
+    ranked = np.sort(peaks)[::-1]
+    return float(ranked[allowed]) if allowed < len(ranked) else 0.0
 
 
 def regime_references(scores: np.ndarray, regimes: np.ndarray, hours: float, quantile: float) -> dict[str, float]:
@@ -361,7 +413,7 @@ class AlarmMonitor:
             s = max(0.0, self.S.get(vid, 0.0) + float(x))
             was_armed = self.armed.get(vid, True)
             S[vid] = s
-            if s > h:
+            if s > h or (self.rule.spike is not None and float(x) > self.rule.spike):
                 on.append(vid)
                 if was_armed:
                     raised.append(vid)

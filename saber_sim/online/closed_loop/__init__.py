@@ -185,6 +185,7 @@ def closed_loop_compare(
     alarm_delays: Sequence[float] = (0.0,),
     per_regime: bool = PER_REGIME,
     reference_quantile: float = REFERENCE_QUANTILE,
+    spike_share: float = 0.0,
     workers: int = 1,
     progress: bool = False,
     cache: str | os.PathLike | None = None,
@@ -196,7 +197,8 @@ def closed_loop_compare(
     :class:`~policies.ego.ReactiveEgo`. ``cache``: a folder that keeps the shared drives for later
     runs of the same settings (:mod:`saber_sim.online.closed_loop.cache`). ``per_regime``: alarm rules
     calibrated per driving regime (:mod:`saber_sim.online.alarms`; False: the baseline CUSUM), their CUSUM
-    reference the ``reference_quantile`` of normal scores. Definitions in the module
+    reference the ``reference_quantile`` of normal scores, a spike limit spending ``spike_share`` of each budget
+    (0: none). Definitions in the module
     docstring; each report is built by :func:`saber_sim.online.closed_loop.report.build_report`.
     """
     alarms = list(alarms) if alarms is not None else [None] * len(detectors)
@@ -226,7 +228,7 @@ def closed_loop_compare(
     reports = []
     for which, alarm in enumerate(alarms):
         rules = calibrate_rules(
-            setup, which, shared["calibration"], rates, seed, behaviours, per_regime, reference_quantile
+            setup, which, shared["calibration"], rates, seed, behaviours, per_regime, reference_quantile, spike_share
         )
         if alarm is not None:
             rules[rate] = alarm

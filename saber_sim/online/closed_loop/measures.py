@@ -94,10 +94,11 @@ def calibrate_rules(
     behaviours: Sequence[str],
     per_regime: bool = False,
     reference_quantile: float = REFERENCE_QUANTILE,
+    spike_share: float = 0.0,
 ) -> dict[float, AlarmRule | None]:
     """Detector ``which``'s rule per rate (None where the calibration hours are too few), sharing one reference,
-    the ``reference_quantile`` of the normal scores (with ``per_regime``, one per regime:
-    :mod:`saber_sim.online.alarms`)."""
+    the ``reference_quantile`` of the normal scores (with ``per_regime``, one per regime), each with a spike limit
+    spending ``spike_share`` of its budget (0: none; :mod:`saber_sim.online.alarms`)."""
     scores, _, regimes = streams(calibration, which)
     regimes = regimes if per_regime else None
     hours = hours_of(calibration)
@@ -120,7 +121,14 @@ def calibrate_rules(
     info["reference_quantile"] = reference_quantile  # the shared reference's, kept in every rule
     return {
         r: calibrate(
-            scores, hours, r, reference=base.reference, calibration=info, regimes=regimes, references=base.references
+            scores,
+            hours,
+            r,
+            reference=base.reference,
+            calibration=info,
+            regimes=regimes,
+            references=base.references,
+            spike_share=spike_share,
         )
         if hours * r >= MIN_EVENTS
         else None
