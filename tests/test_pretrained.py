@@ -158,6 +158,8 @@ def test_a_shipped_alarm_rule_fits_its_run_and_raises_alarms_in_the_wrapper(path
     rule.check_for(detector, preset.id)  # raises for any other run or preset
     assert rule.false_alarms_per_hour == 1.0 and rule.calibration["hours"] >= 10.0
     assert set(rule.references) == set(REGIMES)
+    if path.parent.name.startswith(FORECASTER):  # the forecaster's rule holds its spike limit
+        assert rule.spike is not None and rule.calibration["spike_share"] == 0.25
     env = AnomalyScoreWrapper(
         gym.make("saber/DividedHighway-v0", config={"ego": "agent", "background_vehicles": 4}),
         detector,
