@@ -5,7 +5,7 @@
                                      [--spike-share 0] [--workers 2] [--cache out/closed_loop_cache]
                                      [--out out/closed_loop_benchmark]
                                      [--rules-only] [--rules-calibration-hours 3] [--rules-episodes 10]
-    python benchmarks/closed_loop.py --from OUT
+    python benchmarks/closed_loop.py --from OUT [OUT ...]
 
 Part 1 (``--seed``, default 0): every trained run and CVM on the same closed-loop episodes
 (:func:`saber_sim.online.closed_loop.closed_loop_compare`), the reactive ego's alarms given
@@ -21,7 +21,8 @@ false alarm per hour >= 70 % of anomaly episodes detected with a mean delay <= 2
 >= 85 % and <= 1.5 s with every class >= 50 %. Writes ``OUT/`` (closed_loop.json of every model,
 .md, alarm rules, plots) and prints the run's wall time; the progress bars time each set of drives
 (a second run with the same ``--cache`` drives none of the shared ones). ``--from OUT`` prints the
-same tables from a saved ``OUT/closed_loop.json``.
+same tables from a saved ``OUT/closed_loop.json``; several folders of runs on the same episodes
+(the same seed, episodes and cache, e.g. one alarm rule against another) are ranked together.
 
 Part 2 (``--seed + 1``, a development stream apart from part 1's episodes): the alarm rule's
 choice, measured. On the same unwarned drives, at each budget, the per-vehicle CUSUM with its
@@ -36,6 +37,7 @@ import argparse
 import math
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -189,6 +191,13 @@ def print_reports(reports: list[dict]) -> None:
         print(comparison_markdown(reports))
 
 
+def saved_reports(folders: list[str]) -> list[dict]:
+    """The reports of saved output folders; from several, each model named with its folder."""
+    if len(folders) == 1:
+        return read_reports(folders[0])
+    return [{**r, "model": f"{r['model']} ({Path(f).name})"} for f in folders for r in read_reports(f)]
+
+
 def _pct(x) -> str:
     return "n/a" if x is None else f"{100 * x:.0f} %"
 
@@ -210,14 +219,19 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--cache", help="drive cache folder (reused by later runs of the same settings)")
     ap.add_argument("--out", default="out/closed_loop_benchmark")
-    ap.add_argument("--from", dest="saved", help="report a saved part 1 output folder (OUT) again, driving nothing")
+    ap.add_argument(
+        "--from",
+        dest="saved",
+        nargs="+",
+        help="report saved part 1 output folders (OUT) again, driving nothing; several: compared on their episodes",
+    )
     ap.add_argument("--rules-only", action="store_true", help="part 2 only")
     ap.add_argument("--no-rules", action="store_true", help="part 1 only")
     ap.add_argument("--rules-calibration-hours", type=float, default=3.0, help="part 2: [h] of calibration")
     ap.add_argument("--rules-episodes", type=int, default=10, help="part 2: anomaly episodes per class")
     args = ap.parse_args()
     if args.saved:
-        print_reports(read_reports(args.saved))
+        print_reports(saved_reports(args.saved))
         return
     check_rate(args.false_alarms_per_hour)
     check_spike_share(args.spike_share)

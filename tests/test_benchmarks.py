@@ -73,6 +73,11 @@ def test_the_closed_loop_benchmark_reports_a_saved_run_again(tmp_path, monkeypat
     printed = capsys.readouterr().out
     assert "## Closed loop: cvm on tiny" in printed and "Targets (cvm)" in printed
     assert "| delayed alarms lower, paired difference beyond its interval | 0 s minus 1 s:" in printed
+    spiky = tmp_path / "spiky"  # the same episodes under another rule: the two runs ranked together
+    assert cli([*argv_loop(loop, closed_loop_sizes, tmp_path / "cache", spiky), "--spike-share", "0.5"]) == 0
+    monkeypatch.setattr("sys.argv", ["closed_loop.py", "--from", str(out), str(spiky)])
+    module.main()
+    assert "| cvm (cl) minus cvm (spiky) |" in capsys.readouterr().out
     monkeypatch.setattr("sys.argv", ["closed_loop.py", "--from", str(tmp_path / "cache")])
     with pytest.raises(UserError, match="holds no closed-loop report .*: give the OUT folder of a closed-loop run"):
         module.main()
