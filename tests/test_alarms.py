@@ -151,12 +151,16 @@ def test_a_spike_limit_catches_a_brief_event_the_cusum_misses_within_the_same_bu
     assert rule.spike + 0.01 < min(plain.threshold, rule.threshold)
     assert rule.in_alarm(event)[0, 10] and not plain.in_alarm(event).any()
     assert rule.count(event) == 1 and alarm_state(cusum(event - rule.reference, 0.0), rule.threshold)[0].sum() == 0
+    # the spike holds the alarm until the vehicle's sum returns to 0, so a warned ego is warned for longer
+    S = cusum(event - rule.reference, 0.0)[0]
+    assert rule.in_alarm(event)[0].tolist() == [t >= 10 and S[t] > 0 for t in range(30)] and S[11] > 0
 
 
 def test_the_online_monitor_equals_the_offline_rule_with_a_spike_limit():
     rng = np.random.default_rng(2)
     scores = rng.gamma(1.0, 1.0, (4, 80))
     scores[2, 40:45] = np.nan
+    scores[3, 50] = 5.0  # a spike: held while S stays above 0
     rule = AlarmRule(reference=1.5, threshold=4.0, false_alarms_per_hour=1.0, spike=2.5)
     on, raised = alarm_state(cusum(scores - 1.5, 0.0), 4.0, scores - 1.5, 2.5)
     assert (on & ~alarm_state(cusum(scores, 1.5), 4.0)[0]).any()  # the limit adds steps in alarm

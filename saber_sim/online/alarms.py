@@ -27,8 +27,9 @@ error naming the hours it needs.
 
 Spike limit. A CUSUM that must stay below hours of normal driving needs seconds to cross its
 threshold, and an anomaly whose abnormal stretch is brief is over before it does. A rule with a
-``spike`` limit (combined Shewhart-CUSUM, Lucas 1982) also puts a vehicle in alarm at a step whose
-own excess exceeds ``spike``, whatever its sum; one excursion of ``S`` still raises one alarm.
+``spike`` limit (combined Shewhart-CUSUM, Lucas 1982) also puts a vehicle in alarm from a step whose
+own excess exceeds ``spike``, whatever its sum, until its ``S`` returns to 0 (so that a warned ego
+is warned for more than one step); one excursion of ``S`` still raises one alarm.
 Calibrated with ``spike_share``: the limit is set so that at most that share of the budget's
 alarms are raised by single steps of normal driving, and the threshold then so that the two
 together raise at most the budget (0: no limit, the plain CUSUM).
@@ -211,17 +212,19 @@ def cusum(scores: np.ndarray, reference: float) -> np.ndarray:
 def alarm_state(
     S: np.ndarray, threshold: float, excess: np.ndarray | None = None, spike: float | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
-    """``(in_alarm, raised)`` masks ``(streams, steps)``: above the threshold (or the step's ``excess`` above
-    ``spike``), and the steps an alarm is raised.
+    """``(in_alarm, raised)`` masks ``(streams, steps)``: above the threshold (or from a step whose ``excess`` is
+    above ``spike`` until ``S`` returns to 0), and the steps an alarm is raised.
 
     An alarm is raised on entering the state when ``S`` has been 0 since the previous alarm.
     """
     on = S > threshold
-    if spike is not None:
-        on |= np.nan_to_num(excess, nan=-np.inf) > spike
+    spiked = np.zeros(S.shape, bool) if spike is None else np.nan_to_num(excess, nan=-np.inf) > spike
     raised = np.zeros_like(on)
     armed = np.ones(S.shape[0], bool)
+    latched = np.zeros(S.shape[0], bool)
     for t in range(S.shape[1]):
+        latched = spiked[:, t] | (latched & (S[:, t] > 0.0))  # a spike holds the alarm until S returns to 0
+        on[:, t] |= latched
         raised[:, t] = on[:, t] & armed
         armed = np.where(raised[:, t], False, armed | (S[:, t] == 0.0))
     return on, raised
@@ -392,9 +395,10 @@ class AlarmMonitor:
         self.rule = rule
         self.S: dict[int, float] = {}
         self.armed: dict[int, bool] = {}
+        self.latched: dict[int, bool] = {}
 
     def reset(self) -> None:
-        self.S, self.armed = {}, {}
+        self.S, self.armed, self.latched = {}, {}, {}
 
     def update(
         self, scores: Mapping[int, float], regimes: Mapping[int, int] | None = None
@@ -408,17 +412,19 @@ class AlarmMonitor:
         ids = list(scores)
         regs = None if regimes is None else np.array([regimes[v] for v in ids])
         excess = self.rule.excess(np.array([scores[v] for v in ids], float), regs) if ids else []
-        S, armed, on, raised = {}, {}, [], []
+        spike = self.rule.spike
+        S, armed, latched, on, raised = {}, {}, {}, [], []
         for vid, x in zip(ids, excess):
             s = max(0.0, self.S.get(vid, 0.0) + float(x))
             was_armed = self.armed.get(vid, True)
             S[vid] = s
-            if s > h or (self.rule.spike is not None and float(x) > self.rule.spike):
+            latched[vid] = (spike is not None and float(x) > spike) or (self.latched.get(vid, False) and s > 0.0)
+            if s > h or latched[vid]:
                 on.append(vid)
                 if was_armed:
                     raised.append(vid)
                 armed[vid] = False
             else:
                 armed[vid] = was_armed or s == 0.0
-        self.S, self.armed = S, armed
+        self.S, self.armed, self.latched = S, armed, latched
         return sorted(on), sorted(raised)
