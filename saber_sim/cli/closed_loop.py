@@ -62,8 +62,8 @@ def add_budget_flags(p, when: str = "") -> None:
     p.add_argument(
         "--spike-share",
         type=float,
-        help=f"{when}the share of each budget a spike limit may spend: a vehicle is also in alarm at a step whose "
-        "own excess is above it (default: 0, none)",
+        help=f"{when}the share of each budget a spike limit may spend: a vehicle is also in alarm from a step whose "
+        "own excess is above it until its sum returns to 0 (default: 0, none)",
     )
 
 
