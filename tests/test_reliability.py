@@ -425,11 +425,14 @@ def test_an_evaluate_option_for_training_without_models_is_an_error(tiny_dataset
     assert not (tmp_path / "e").exists()
 
 
-@pytest.mark.parametrize("option", ["--false-alarms-per-hour", "--calibration-hours", "--normal-hours"])
+@pytest.mark.parametrize(
+    "option",
+    ["--false-alarms-per-hour", "--calibration-hours", "--normal-hours", "--reference-quantile", "--spike-share"],
+)
 def test_a_stress_budget_option_without_closed_loop_is_an_error(cvm_run, tmp_path, monkeypatch, capsys, option):
     episodes = []
     monkeypatch.setattr(generator, "run_episode", lambda *a: episodes.append(a))
-    argv = ["stress", "--checkpoint", str(cvm_run), *STRESS, option, "30", "--out", str(tmp_path / "s")]
+    argv = ["stress", "--checkpoint", str(cvm_run), *STRESS, option, "0.5", "--out", str(tmp_path / "s")]
     assert f"{option} acts only with --closed-loop" in fails(capsys, argv) and episodes == []
 
 
