@@ -92,12 +92,17 @@ def test_the_online_monitor_equals_the_offline_rule():
     scores[1, 30:40] = np.nan  # vehicle 1 leaves and comes back
     rule = AlarmRule(reference=1.5, threshold=2.0, false_alarms_per_hour=1.0)
     on, raised = alarm_state(cusum(scores, rule.reference), rule.threshold)
+    _assert_the_monitor_gives(rule, scores, on, raised)
+
+
+def _assert_the_monitor_gives(rule: AlarmRule, scores: np.ndarray, on: np.ndarray, raised: np.ndarray) -> None:
+    """The online monitor, fed ``scores`` step by step, is in alarm and raises alarms exactly where the masks say."""
     monitor = AlarmMonitor(rule)
     for t in range(scores.shape[1]):
-        now = {v: scores[v, t] for v in range(4) if not np.isnan(scores[v, t])}
+        now = {v: scores[v, t] for v in range(len(scores)) if not np.isnan(scores[v, t])}
         alarmed, new = monitor.update(now)
-        assert alarmed == [v for v in range(4) if on[v, t]]
-        assert new == [v for v in range(4) if raised[v, t]]
+        assert alarmed == [v for v in range(len(scores)) if on[v, t]]
+        assert new == [v for v in range(len(scores)) if raised[v, t]]
 
 
 def test_a_rule_round_trips_and_refuses_another_detector(tmp_path):
@@ -164,12 +169,7 @@ def test_the_online_monitor_equals_the_offline_rule_with_a_spike_limit():
     rule = AlarmRule(reference=1.5, threshold=4.0, false_alarms_per_hour=1.0, spike=2.5)
     on, raised = alarm_state(cusum(scores - 1.5, 0.0), 4.0, scores - 1.5, 2.5)
     assert (on & ~alarm_state(cusum(scores, 1.5), 4.0)[0]).any()  # the limit adds steps in alarm
-    monitor = AlarmMonitor(rule)
-    for t in range(scores.shape[1]):
-        now = {v: scores[v, t] for v in range(4) if not np.isnan(scores[v, t])}
-        alarmed, new = monitor.update(now)
-        assert alarmed == [v for v in range(4) if on[v, t]]
-        assert new == [v for v in range(4) if raised[v, t]]
+    _assert_the_monitor_gives(rule, scores, on, raised)
     assert rule.in_alarm(scores).tolist() == on.tolist()
 
 

@@ -18,12 +18,11 @@ from saber_sim.online.closed_loop.drive import Drive, Setup
 from saber_sim.online.closed_loop.measures import alarms_raised, detections, hours_of
 from saber_sim.online.closed_loop.summary import (
     SUMMARY_BUDGETS,
+    by_delay,
     compare,
-    crashes,
     delay_check,
     episodes_to_separate,
     figure,
-    resampled,
 )
 from saber_sim.util.atomic import Outputs, atomic_dir, check_output_dir, write_text
 from saber_sim.util.errors import UserError
@@ -100,7 +99,8 @@ def build_report(
         for d in run
     ]
     report = {"seed": seed, "egos": egos, "alarm_delays_s": delays, "summary_budgets": budgets, "episodes": episodes}
-    summary = {name: _summary(report, name) for name in egos}
+    samples = {name: by_delay(report, name) for name in egos}
+    summary = {name: _summary(report, samples[name]) for name in egos}
     return plain(
         {
             "format": FORMAT,
@@ -122,7 +122,7 @@ def build_report(
             "operating_curve": curve,
             "summary_budgets": budgets,
             "summary": summary,
-            "delay_check": {name: delay_check(report, name) for name in egos},
+            "delay_check": {name: delay_check(report, name, samples[name]) for name in egos},
             "classes": classes,
             "overall": overall,
             "avoided_share": overall[egos[0]]["avoided_share"],
@@ -216,11 +216,11 @@ def _dangerous(unwarned: dict) -> bool:
     return endangered(unwarned["collision_rate"], unwarned["ttc_below_1"])
 
 
-def _summary(report: Mapping, ego: str) -> dict:
-    """Per alarm delay, the summary figure of ``ego`` (:mod:`saber_sim.online.closed_loop.summary`)."""
-    delays = report["alarm_delays_s"]
-    samples = resampled([crashes(report, ego, d) for d in delays], report["seed"])
-    return {str(d): {**figure(samples[:, i]), "budgets": list(report["summary_budgets"])} for i, d in enumerate(delays)}
+def _summary(report: Mapping, samples: np.ndarray) -> dict:
+    """Per alarm delay, the summary figure of one ego from its :func:`~saber_sim.online.closed_loop.summary.by_delay`
+    samples."""
+    budgets = list(report["summary_budgets"])
+    return {str(d): {**figure(samples[:, i]), "budgets": budgets} for i, d in enumerate(report["alarm_delays_s"])}
 
 
 # -- Markdown ---------------------------------------------------------------------------------
@@ -305,8 +305,8 @@ def comparison_markdown(reports: Sequence[dict]) -> str:
 def _summary_line(report: dict) -> str:
     lo, hi = (report["summary_budgets"] or [None])[0], (report["summary_budgets"] or [None])[-1]
     parts = []
-    for name, by_delay in report["summary"].items():
-        for delay, s in by_delay.items():
+    for name, figures in report["summary"].items():
+        for delay, s in figures.items():
             ci = s["ci95"]
             interval = f" (95 % interval {_pct(ci[0])}-{_pct(ci[1])})" if ci else ""
             parts.append(f"{name}, alarms {float(delay):g} s late: {_pct(s['avoided_share'])} %{interval}")

@@ -103,11 +103,17 @@ def episodes_to_separate(diff: Mapping) -> float | None:
     return ((ci[1] - ci[0]) / 2 / abs(d)) ** 2
 
 
-def delay_check(report: Mapping, ego: str) -> list[dict]:
+def by_delay(report: Mapping, ego: str) -> np.ndarray:
+    """:func:`resampled` of ``ego``'s summary figure at each of ``report``'s alarm delays, in their order."""
+    return resampled([crashes(report, ego, d) for d in report["alarm_delays_s"]], report["seed"])
+
+
+def delay_check(report: Mapping, ego: str, samples: np.ndarray | None = None) -> list[dict]:
     """Each consecutive pair of alarm delays of ``ego`` in ``report``: the paired :func:`difference` of their
-    summary figures (earlier minus later; a valid figure gives an interval above zero)."""
+    summary figures (earlier minus later; a valid figure gives an interval above zero). ``samples``:
+    :func:`by_delay`'s, where already drawn."""
     delays = report["alarm_delays_s"]
-    samples = resampled([crashes(report, ego, d) for d in delays], report["seed"])
+    samples = by_delay(report, ego) if samples is None else samples
     return [
         {"earlier_s": delays[i], "later_s": delays[i + 1], **difference(samples[:, i], samples[:, i + 1])}
         for i in range(len(delays) - 1)
