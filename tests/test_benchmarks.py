@@ -106,23 +106,24 @@ def test_detection_writes_the_rule_a_closed_loop_run_of_the_same_cache_writes(
     with pytest.raises(UserError, match="alarm-0-cvm.json exists; give another --alarms folder"):
         module.main()
     assert written.read_text() == (out / "alarm.json").read_text()
+
+    def rules_from_both(flags: list[str], name: str) -> tuple[dict, dict]:
+        """The rule detection.py writes with ``flags``, and the one a closed-loop run of the same cache writes."""
+        assert cli([*argv_loop(loop, closed_loop_sizes, cache, tmp_path / f"cl-{name}"), *flags]) == 0
+        monkeypatch.setattr("sys.argv", [*argv, *flags, "--alarms", str(tmp_path / name), "--alarm-rate", "600"])
+        module.main()
+        read = [tmp_path / name / "alarm-0-cvm.json", tmp_path / f"cl-{name}" / "alarm.json"]
+        return tuple(json.loads(path.read_text()) for path in read)
+
     # another CUSUM reference: the same rule from both, its quantile recorded, its reference higher
-    assert cli([*argv_loop(loop, closed_loop_sizes, cache, tmp_path / "cl98"), "--reference-quantile", "0.98"]) == 0
-    rule98 = ["--reference-quantile", "0.98", "--alarms", str(tmp_path / "rules98"), "--alarm-rate", "600"]
-    monkeypatch.setattr("sys.argv", [*argv, *rule98])
-    module.main()
-    high = json.loads((tmp_path / "rules98" / "alarm-0-cvm.json").read_text())
-    assert high == json.loads((tmp_path / "cl98" / "alarm.json").read_text())
+    high, high_loop = rules_from_both(["--reference-quantile", "0.98"], "q98")
+    assert high == high_loop
     low = json.loads(written.read_text())
     assert high["calibration"]["reference_quantile"] == 0.98 and low["calibration"]["reference_quantile"] == 0.95
     assert high["reference"] > low["reference"]
     # a spike limit: the same rule from both, its share recorded, the budget kept
-    assert cli([*argv_loop(loop, closed_loop_sizes, cache, tmp_path / "clspike"), "--spike-share", "0.5"]) == 0
-    spike_args = ["--spike-share", "0.5", "--alarms", str(tmp_path / "rs"), "--alarm-rate", "600"]
-    monkeypatch.setattr("sys.argv", [*argv, *spike_args])
-    module.main()
-    spiky = json.loads((tmp_path / "rs" / "alarm-0-cvm.json").read_text())
-    assert spiky == json.loads((tmp_path / "clspike" / "alarm.json").read_text())
+    spiky, spiky_loop = rules_from_both(["--spike-share", "0.5"], "spike")
+    assert spiky == spiky_loop
     assert spiky["calibration"]["spike_share"] == 0.5 and "spike" in spiky and "spike" not in low
     assert spiky["calibration"]["alarms"] <= 600 * spiky["calibration"]["hours"]  # within the budget
     meta = json.loads((cache / "meta.json").read_text())
