@@ -599,7 +599,8 @@ def test_runs_of_different_presets_are_not_compared(tiny_dataset, tmp_path, caps
     from saber_sim.offline.training import train_run
 
     other = tmp_path / "other"
-    generate(customise(get_preset("tiny"), background_vehicles=2), seed=0, out=other, progress=False)
+    few = dict(train_episodes=1, val_episodes=1, test_normal_episodes=1, behaviours=("wrong_way",))
+    generate(customise(get_preset("tiny"), background_vehicles=2, **few), seed=0, out=other, progress=False)
     a = train_run("cvm", tiny_dataset, tmp_path / "a", progress=False)
     b = train_run("cvm", other, tmp_path / "b", progress=False)
     assert main(["closed-loop", "--checkpoint", str(a), str(b), "--no-progress"]) == 2

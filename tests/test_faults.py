@@ -272,16 +272,18 @@ def test_resume_of_a_finished_run_with_other_flags_is_an_error(killed_run, tiny_
 
 
 # -- kill -9 of generation --------------------------------------------------------------------------
-def test_kill_9_mid_generation_leaves_no_dataset_and_the_next_run_cleans_up(tiny_dataset, tmp_path):
-    out = tmp_path / "ds"
-    argv = ["generate", "--preset", "tiny", "--out", str(out), "--no-progress"]
+def test_kill_9_mid_generation_leaves_no_dataset_and_the_next_run_cleans_up(tmp_path):
+    out, unbroken = tmp_path / "ds", tmp_path / "unbroken"
+    small = ["generate", "--preset", "tiny", "--train-episodes", "1", "--test-per-class", "0", "--no-progress"]
+    argv = [*small, "--out", str(out)]  # six episodes
     killed = python(kill_at("episode", 4, repr(argv)), tmp_path)
     assert killed.returncode == -signal.SIGKILL
     left = [p.name for p in tmp_path.iterdir()]
     assert len(left) == 1 and left[0].startswith(".ds.saber-tmp-")  # the unfinished temporary folder only
     assert main(argv) == 0
     assert [p.name for p in tmp_path.iterdir()] == ["ds"]
-    assert read_meta(out)["content_hash"] == read_meta(tiny_dataset)["content_hash"]
+    assert main([*small, "--out", str(unbroken)]) == 0
+    assert read_meta(out)["content_hash"] == read_meta(unbroken)["content_hash"]
 
 
 def test_kill_9_while_replacing_a_dataset_keeps_the_old_one(tmp_path):
@@ -743,6 +745,7 @@ def test_train_runs_returns_the_run_folders_and_reuses_finished_ones(tiny_datase
 def test_a_closed_standard_output_is_one_line_and_the_dataset_is_complete(tmp_path):
     out = tmp_path / "ds"
     argv = [sys.executable, "-m", "saber_sim.cli", "generate", "--preset", "tiny", "--out", str(out), "--no-progress"]
+    argv += ["--train-episodes", "1", "--test-per-class", "0"]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     child = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     child.stdout.close()  # the reader leaves before the command prints, as `| head -c 0` would

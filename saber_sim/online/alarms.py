@@ -330,6 +330,7 @@ def calibrate(
     of the budget a spike limit may spend (0: none; the module docstring).
     """
     rate = check_rate(rate)
+    spike_share = check_spike_share(spike_share, "spike_share")
     if hours * rate < MIN_EVENTS:
         raise UserError(
             f"{rate:g} false alarms per hour needs at least {needed_hours(rate):.3g} h of normal "
@@ -350,7 +351,7 @@ def calibrate(
     peaks, spikes = excursion_peaks(S), excursion_peaks(S, excess)
     allowed = int(math.floor(rate * hours))
     spike = None
-    if check_spike_share(spike_share, "spike_share") > 0:
+    if spike_share > 0:
         spike = _limit(spikes, math.floor(spike_share * allowed))
     by_spike = spikes > spike if spike is not None else np.zeros(len(peaks), bool)
     threshold = _limit(peaks[~by_spike], allowed - int(by_spike.sum()))
