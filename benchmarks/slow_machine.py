@@ -73,6 +73,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     finally:
         for process in spinners:
             process.terminate()
+            process.join()
     print(
         f"{cores} cores, {n} spinners: factor asked {args.factor:g}, measured {measured:.2f}; "
         f"command exited {status} after {wall:.1f} s ({wall / 60:.1f} min)"

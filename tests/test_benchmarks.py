@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import multiprocessing
+import os
 import runpy
 import sys
 from pathlib import Path
@@ -168,3 +170,15 @@ def test_the_horizon_variants_are_runs_of_their_settings_and_a_bad_one_writes_no
     with pytest.raises(UserError, match="from 1 to 13 steps"):
         bench.main()
     assert not (tmp_path / "bad").exists()
+
+
+def test_the_slow_machine_runs_the_command_beside_spinners_and_passes_its_exit_status_on(monkeypatch, capsys):
+    bench = _load(Path(__file__).parents[1] / "benchmarks" / "slow_machine.py", monkeypatch)
+    monkeypatch.setattr(bench, "PROBE_ITERATIONS", 100_000)
+    cores = os.cpu_count()
+    assert bench.spinners_for(1, cores) == 0 and bench.spinners_for(3, 2) == 4 and bench.spinners_for(1.5, 2) == 1
+    status = bench.main(["--factor", "2", "--", sys.executable, "-c", "import sys; sys.exit(3)"])
+    assert status == 3 and f"{cores} cores, {cores} spinners: factor asked 2, measured " in capsys.readouterr().out
+    assert not multiprocessing.active_children()  # the spinners stopped with the command
+    with pytest.raises(SystemExit, match="--factor must be at least 1, got 0.5"):
+        bench.main(["--factor", "0.5", "--", "true"])
