@@ -240,8 +240,10 @@ class PassiveEgo(Ego):
     # -- shared rules -----------------------------------------------------------------------
     def command(self, env, acceleration: float, lane_index: tuple | None = None) -> np.ndarray:
         """The action that accelerates at ``acceleration`` [m/s2] and steers along ``lane_index``, which becomes the
-        vehicle's ``target_lane_index`` (default: the target lane it has)."""
+        vehicle's ``target_lane_index`` (default: the target lane it has). Braking ends at a standstill: the ego
+        never rolls backwards, as highway-env's kinematics would let a car braking hard do."""
         ego = env.vehicle
+        acceleration = max(acceleration, -float(ego.speed) * env.config["policy_frequency"])
         ego.target_lane_index = lane_index or target_lane(ego)
         steering = steer_along(ego, env.road.network.get_lane(ego.target_lane_index))
         lo, hi = ACCELERATION_RANGE

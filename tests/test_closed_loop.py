@@ -116,6 +116,21 @@ def test_reactive_ego_holds_back_behind_an_alarmed_vehicle_ahead_and_brakes_to_a
     assert _acceleration(ReactiveEgo().act(stopped, {7})) == pytest.approx(ACCELERATION_RANGE[0])
 
 
+def test_a_built_in_ego_braking_to_a_stop_stays_at_a_standstill():
+    env = _scene(1, [(EASTBOUND, 0, 100.0, 22.0, 7)])  # a warned car beside, no lane to move to: full braking
+    ego, lane, speeds = ReactiveEgo(), env.road.network.get_lane((*EASTBOUND, 0)), []
+    chaser = env.road.vehicles[1]
+    for _ in range(40):  # 8 s; the car is held level with the ego and 1.2 m over towards it, as a pusher
+        chaser.position, chaser.speed = (
+            lane.position(lane.local_coordinates(env.vehicle.position)[0], 1.2),
+            env.vehicle.speed,
+        )
+        env.action_type.act(ego.act(env, {7}))
+        env.advance()
+        speeds.append(float(env.vehicle.speed))
+    assert speeds[-1] == pytest.approx(0.0, abs=1e-9) and min(speeds) > -1e-9  # highway-env's cars roll back
+
+
 def test_reactive_ego_passes_behind_a_car_crossing_its_lane_ahead():
     env = _scene(1, [(EASTBOUND, 0, 115.0, 15.0, 7)], heading=0.3)  # slower, ahead, cutting across to the right
     env.road.vehicles[1].position[1] = 5.5  # over the line: the lane it leaves is free
