@@ -15,7 +15,11 @@ must apply, else the script stops and names it):
   ``int()`` of a one-element 1-d array);
 - ``config_stgae_train.yaml``: ``num_epochs`` set to ``--epochs`` (published: 250), nothing else.
 
-``datasets/maad`` in the copy links to the export (``DATA/maad``). MAAD's scripts run with
+``datasets/maad`` in the copy links to ``OUT/maad_input``: the export (``DATA/maad``) with every
+scene kept to one agent set, as MAAD's recordings are and its evaluation needs (it stacks every
+agent's predictions of a frame): a scene whose agent leaves the road's recorded stretch early ends
+before the first frame that agent is missing from (the scenes cut and the frames dropped are
+printed and recorded). MAAD's scripts run with
 ``torch.manual_seed(--seed)`` and one torch thread; they need torch, numpy, networkx, pyyaml,
 matplotlib, scikit-learn, pandas, joblib and tqdm in the interpreter ``--python`` (default: this one).
 
@@ -127,6 +131,28 @@ def scratch_copy(repo: Path, code: Path, export: Path, epochs: int) -> None:
     if link.is_symlink() or link.exists():
         link.unlink()
     link.symlink_to(export.resolve(), target_is_directory=True)
+
+
+def constant_agents(export: Path, folder: Path) -> dict[str, int]:
+    """``export`` copied to ``folder`` with each scene kept to one agent set: a scene is cut before the first frame
+    one of its agents is missing from. Returns ``{"split/file": frames dropped}`` of the scenes cut."""
+    if folder.exists():
+        shutil.rmtree(folder)
+    cut = {}
+    for src in sorted(export.glob("*/*.txt")):
+        dst = folder / src.parent.name / src.name
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        lines = src.read_text().splitlines(keepends=True)
+        rows = np.loadtxt(lines, ndmin=2) if lines else np.zeros((0, 7))
+        frames, counts = np.unique(rows[:, 0], return_counts=True)
+        short = np.flatnonzero(counts < len(np.unique(rows[:, 2])))
+        if not len(short):
+            shutil.copy2(src, dst)
+            continue
+        end = frames[short[0]]
+        dst.write_text("".join(line for line, frame in zip(lines, rows[:, 0]) if frame < end))
+        cut[f"{src.parent.name}/{src.name}"] = int(len(frames) - short[0])
+    return cut
 
 
 def run_maad(code: Path, python: str, script: str, config: str, seed: int) -> None:
@@ -410,8 +436,10 @@ def main() -> None:
     export = args.data / "maad"
     if not (export / "train").is_dir() or not (export / "test").is_dir():
         raise SystemExit(f"{export}: no MAAD export; generate the dataset with --maad-export")
-    code = args.out / "maad_code"
-    scratch_copy(args.maad_repo, code, export, args.epochs)
+    code, maad_input = args.out / "maad_code", args.out / "maad_input"
+    cut = constant_agents(export, maad_input)
+    print(f"scenes cut to one agent set: {len(cut)} ({sum(cut.values())} frames dropped)")
+    scratch_copy(args.maad_repo, code, maad_input, args.epochs)
     state_file = code / "reference_state.json"
     state = json.loads(state_file.read_text()) if state_file.exists() else {}
     if state.get("epochs", args.epochs) != args.epochs or state.get("seed", args.seed) != args.seed:
@@ -438,7 +466,7 @@ def main() -> None:
         "maad-code stgae": exp / state["features_test"],
         "maad-code cvm": code / state["cvm"],
     }
-    scores = pd.concat([frame_scores_of(d, export / "test", labels, m, args.seed) for m, d in sources.items()])
+    scores = pd.concat([frame_scores_of(d, maad_input / "test", labels, m, args.seed) for m, d in sources.items()])
     scores_path = args.out / "maad_code_scores.parquet"
     scores.to_parquet(scores_path, index=False)
     result = evaluate(  # MAAD's code scores the frames its windows cover: each measured on its own, as MAAD does
@@ -453,7 +481,8 @@ def main() -> None:
     own = {m: json.loads((d / "results.json").read_text()) for m, d in sources.items()}
     report = [
         f"MAAD's code ({args.maad_repo}) and saber-sim on {args.data} (preset {read_meta(args.data)['preset']}), "
-        f"{args.epochs} epochs, seed {args.seed}, KDE: {args.kde}; MAAD's STGAE tested at epoch {state['epoch']}",
+        f"{args.epochs} epochs, seed {args.seed}, KDE: {args.kde}; MAAD's STGAE tested at epoch {state['epoch']}; "
+        f"scenes cut to one agent set for MAAD's code: {len(cut)} ({sum(cut.values())} frames dropped)",
         "",
         "Table 1 (saber-sim's metrics on every run's frame scores):",
         "",
@@ -477,7 +506,12 @@ def main() -> None:
     print(text)
     (args.out / "maad_reference.md").write_text(text)
     (args.out / "maad_reference.json").write_text(
-        json.dumps(plain({"state": state, "equivalence": diffs, "maad_own_metrics": own, **result["report"]}), indent=2)
+        json.dumps(
+            plain(
+                {"state": state, "equivalence": diffs, "cut_scenes": cut, "maad_own_metrics": own, **result["report"]}
+            ),
+            indent=2,
+        )
     )
 
 
