@@ -20,8 +20,10 @@ scene kept to one agent set, as MAAD's recordings are and its evaluation needs (
 agent's predictions of a frame): a scene whose agent leaves the road's recorded stretch early ends
 before the first frame that agent is missing from (the scenes cut and the frames dropped are
 printed and recorded). MAAD's scripts run with
-``torch.manual_seed(--seed)`` and one torch thread; they need torch, numpy, networkx, pyyaml,
-matplotlib, scikit-learn, pandas, joblib and tqdm in the interpreter ``--python`` (default: this one).
+``torch.manual_seed(--seed)``, one torch thread and torch's ``file_system`` sharing strategy (with the
+default one, MAAD's data loaders run out of file descriptors on ``maad-v3``'s test split); they need
+torch, numpy, networkx, pyyaml, matplotlib, scikit-learn, pandas, joblib and tqdm in the interpreter
+``--python`` (default: this one).
 
 Steps (finished ones are reused from OUT):
 
@@ -136,7 +138,10 @@ def scratch_copy(repo: Path, code: Path, export: Path, epochs: int) -> None:
 def constant_agents(export: Path, folder: Path) -> dict[str, int]:
     """``export`` copied to ``folder`` with each scene kept to one agent set: a scene is cut before the first frame
     one of its agents is missing from. Returns ``{"split/file": frames dropped}`` of the scenes cut."""
-    if folder.exists():
+    if folder.exists():  # an earlier run's copy; anything else there is not this script's to delete
+        foreign = [p for p in folder.rglob("*") if p.is_file() and (p.suffix != ".txt" or p.parent.parent != folder)]
+        if foreign:
+            raise SystemExit(f"{foreign[0]} was not written by this script; choose another --out")
         shutil.rmtree(folder)
     cut = {}
     for src in sorted(export.glob("*/*.txt")):
@@ -159,6 +164,8 @@ def run_maad(code: Path, python: str, script: str, config: str, seed: int) -> No
     """Run one of MAAD's scripts in ``code`` as ``__main__``, seeded, one torch thread, no display."""
     boot = (
         f"import runpy, sys, torch; torch.manual_seed({seed}); torch.set_num_threads(1); "
+        # MAAD's loaders pass every window to the main process through a file descriptor of its own, by default
+        "torch.multiprocessing.set_sharing_strategy('file_system'); "
         f"sys.argv = [{script!r}, '--config', {config!r}]; runpy.run_path({script!r}, run_name='__main__')"
     )
     env = {**os.environ, "MPLBACKEND": "Agg", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "PYTHONPATH": str(code)}

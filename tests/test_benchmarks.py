@@ -182,3 +182,32 @@ def test_the_slow_machine_runs_the_command_beside_spinners_and_passes_its_exit_s
     assert not multiprocessing.active_children()  # the spinners stopped with the command
     with pytest.raises(SystemExit, match="--factor must be at least 1, got 0.5"):
         bench.main(["--factor", "0.5", "--", "true"])
+
+
+def test_maads_code_reads_each_scene_with_one_agent_set(tmp_path, monkeypatch):
+    bench = _load(Path(__file__).parents[1] / "benchmarks" / "maad_reference.py", monkeypatch)
+    export = tmp_path / "maad"
+    (export / "test").mkdir(parents=True)
+    (export / "train").mkdir()
+    row = "{f}\t{t}\t{a}\t1.5\t2.5\t0\t-1\n"
+    whole = "".join(row.format(f=f, t=f / 5, a=a) for f in range(4) for a in (0, 1))
+    early = "".join(row.format(f=f, t=f / 5, a=a) for f in range(5) for a in (0, 1) if a == 0 or f < 2)
+    (export / "train" / "normal_000000.txt").write_text(whole)
+    (export / "test" / "abnormal_000001.txt").write_text(early)
+    (tmp_path / "in" / "test").mkdir(parents=True)
+    (tmp_path / "in" / "notes.md").write_text("mine")
+    with pytest.raises(SystemExit, match="notes.md was not written by this script; choose another --out"):
+        bench.constant_agents(export, tmp_path / "in")
+    (tmp_path / "in" / "notes.md").unlink()
+    (tmp_path / "in" / "test" / "stale.txt").write_text("from an earlier run")
+    cut = bench.constant_agents(export, tmp_path / "in")
+    assert cut == {"test/abnormal_000001.txt": 3}  # frames 2, 3 and 4 lack agent 1
+    assert (tmp_path / "in" / "train" / "normal_000000.txt").read_text() == whole
+    kept = (tmp_path / "in" / "test" / "abnormal_000001.txt").read_text().splitlines()
+    assert [line.split("\t")[:3] for line in kept] == [
+        ["0", "0.0", "0"],
+        ["0", "0.0", "1"],
+        ["1", "0.2", "0"],
+        ["1", "0.2", "1"],
+    ]
+    assert not (tmp_path / "in" / "test" / "stale.txt").exists()
