@@ -211,3 +211,31 @@ def test_maads_code_reads_each_scene_with_one_agent_set(tmp_path, monkeypatch):
         ["1", "0.2", "1"],
     ]
     assert not (tmp_path / "in" / "test" / "stale.txt").exists()
+
+
+def test_member_weights_divide_one_members_scale_and_refuse_what_they_cannot_weight(
+    tiny_dataset, tmp_path, monkeypatch, capsys
+):
+    from saber_sim.models import load_detector
+    from saber_sim.offline.training import train_run
+
+    bench = _load(Path(__file__).parents[1] / "benchmarks" / "member_weights.py", monkeypatch)
+    run = train_run("lane-residual+cvm", tiny_dataset, tmp_path / "ens", progress=False).parent
+    out = tmp_path / "variants"
+    monkeypatch.setattr("sys.argv", ["member_weights.py", "--run", str(run), "--member", "lane-residual"])
+    monkeypatch.setattr("sys.argv", [*sys.argv, "--weights", "0.5", "2", "--out", str(out)])
+    bench.main()
+    base = load_detector(run).scales
+    for w in (0.5, 2.0):
+        variant = load_detector(out / f"ens-lane-residual{w:g}").scales
+        assert variant[0] == pytest.approx(base[0] / w) and variant[1] == base[1]
+    with pytest.raises(UserError, match="ens-lane-residual0.5 exists; give another --out"):
+        bench.main()
+    ckpt = bench.load_checkpoint(run / "checkpoint.pt")
+    with pytest.raises(UserError, match="'saber-vae' is not a member of lane-residual\\+cvm"):
+        bench.weighted(ckpt, "saber-vae", 0.5)
+    with pytest.raises(UserError, match="a member weight must be a finite number > 0, got 0.0"):
+        bench.weighted(ckpt, "cvm", 0.0)
+    cvm = bench.load_checkpoint(train_run("cvm", tiny_dataset, tmp_path / "cvm", progress=False))
+    with pytest.raises(UserError, match="cvm is not an ensemble run"):
+        bench.weighted(cvm, "cvm", 0.5)
