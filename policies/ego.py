@@ -175,10 +175,10 @@ class Ego:
     ``warned``, the ids of the vehicles it is warned about, and ``scores``, the detector's
     per-vehicle scores of the step where there are any ({} unwarned and for the oracle).
     ``act`` returns an action of the env's action space, set by :attr:`action`. A policy's
-    drive with nothing warned is its unwarned drive: ``act`` must depend on ``warned`` and
-    ``scores`` only through their contents (the closed loop reuses an unwarned drive for an
-    alarm-warned one in which no alarm was raised). Draw any randomness from
-    ``env.unwrapped.np_random``.
+    drive with nothing warned is its unwarned drive: with ``warned`` empty, ``act`` must act as
+    unwarned, whatever ``scores`` holds (the closed loop reuses an unwarned drive for an
+    alarm-warned one in which no alarm was raised, and drives alarm-warned ones as one until
+    their first warning). Draw any randomness from ``env.unwrapped.np_random``.
     """
 
     name: ClassVar[str] = ""  #: snake_case, unique among the egos of a run

@@ -25,8 +25,9 @@ from saber_sim.online import AnomalyScoreWrapper
 from saber_sim.online.alarms import AlarmRule
 from saber_sim.online.closed_loop import closed_loop_compare, closed_loop_eval, summary
 from saber_sim.online.closed_loop.cache import source_files
-from saber_sim.online.closed_loop.drive import Setup, drive, recorder_of
+from saber_sim.online.closed_loop.drive import Setup, branched_drives, drive, recorder_of, run_drives
 from saber_sim.online.closed_loop.episodes import plan
+from saber_sim.online.closed_loop.measures import first_warned_step, scores_until
 from saber_sim.online.closed_loop.report import OUTPUTS, closed_loop_markdown, comparison_markdown
 from saber_sim.online.closed_loop.warnings import WARNINGS, Alarms, Oracle, Unwarned, oracle_warning
 from saber_sim.scoring import score_table
@@ -571,6 +572,32 @@ def test_a_delayed_alarm_raises_the_warned_egos_delay_by_exactly_the_delay():
     assert (check["earlier_s"], check["later_s"]) == (0.0, 1.0)
     saved = json.loads(json.dumps(report))  # a saved report gives the figures of the run that wrote it
     assert summary.delay_check(saved, "reactive") == report["delay_check"]["reactive"]
+
+
+DELAYS = (5, 5, 0, 10)  # [steps] the four rules' alarms 1, 1, 0 and 2 s late
+
+
+def _warnings(rules: list[AlarmRule], known: list[dict], block: float) -> list[Alarms]:
+    return [Alarms(CVM(), rule, block, delay, k) for rule, delay, k in zip(rules, DELAYS, known)]
+
+
+def test_drives_simulated_as_one_until_each_ones_first_warning_equal_drives_from_the_start():
+    setup = Setup(get_preset("tiny"), (CVM(),), background_vehicles=1)
+    ego = ReactiveEgo()
+    episodes = plan(setup.preset, ["wrong_way", "right_spreading"], 1, 0.0, 0, "anomaly")
+    env = DividedHighwayEnv(config=setup.env_config(ego))
+    rules = [AlarmRule(0.5, threshold, 1.0, {}) for threshold in (1.0, 5.0, 20.0, 1e12)]
+    for ep in episodes:
+        (unwarned,) = run_drives(setup, ego, "unwarned", [ep])
+        firsts = [first_warned_step(unwarned, 0, rule, delay) for rule, delay in zip(rules, DELAYS)]
+        assert None not in firsts[:3] and len(set(firsts[:3])) == 3 and firsts[3] is None  # branches at three steps
+        firsts[3] = unwarned.steps  # never warned: the trunk's own end
+        known = [scores_until(unwarned, 0, k) for k in firsts]
+        branched = branched_drives(env, ego, ep, _warnings(rules, known, setup.preset.block), firsts)
+        alone = [drive(env, ego, ep, w) for w in _warnings(rules, known, setup.preset.block)]
+        assert [d.to_json() for d in branched] == [d.to_json() for d in alone]
+        assert branched[3].to_json() == unwarned.to_json()
+        assert branched[0].detection_delay is not None and branched[0].to_json() != branched[3].to_json()
 
 
 def test_several_detectors_in_one_run_give_each_detectors_results_alone(tiny_reports):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import weakref
 from collections.abc import Callable, Sequence
 
@@ -53,6 +54,14 @@ class StableIds:
                     self._ids[v] = self._next
                     self._next += 1
         return [self._ids[v] for v in vehicles]
+
+    def __deepcopy__(self, memo: dict) -> StableIds:
+        """A copy whose ids follow the copies of the vehicles (weakref's own deep copy keeps the originals as keys)."""
+        new = StableIds()
+        memo[id(self)] = new
+        new._ids = weakref.WeakKeyDictionary({copy.deepcopy(v, memo): i for v, i in self._ids.items()})
+        new._next = self._next
+        return new
 
     def __len__(self) -> int:
         """Vehicles holding an id (those still alive)."""

@@ -22,8 +22,9 @@ from onset while the behaviour acts, the **oracle**: the best any detector could
 episodes are driven unwarned by the first ego. Unwarned and oracle drives do not depend on
 any detector: they are driven once for every detector of a run, and with ``cache`` once for
 every run with the same settings. An alarm-warned drive equals the unwarned one up to the
-first step an alarm reaches the ego; it is simulated from the start, scored live from that
-step on, and taken as the unwarned drive where no alarm ever comes.
+first step an alarm reaches the ego; one detector's alarm-warned drives of an episode (every
+budget and delay) are simulated as one from the start, each copied off at its first warned step
+and scored live from there, and a drive no alarm ever reaches is taken as the unwarned drive.
 
 Alarms. The rule (:mod:`saber_sim.online.alarms`) is calibrated on the calibration episodes'
 causal per-vehicle scores, per driving regime by default (each regime its own reference), to
@@ -59,7 +60,7 @@ from __future__ import annotations
 
 import math
 import os
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import replace
 from pathlib import Path
 
@@ -232,19 +233,16 @@ def closed_loop_compare(
         )
         if alarm is not None:
             rules[rate] = alarm
-        warned = {
-            ego.name: {
-                d: {
-                    r: _alarm_drives(
-                        setup, ego, anomaly, shared["unwarned"][ego.name], which, rule, steps, workers, progress
-                    )
-                    for r, rule in rules.items()
-                    if rule is not None and (steps == 0 or SUMMARY_BUDGETS[0] <= r <= SUMMARY_BUDGETS[1])
-                }
-                for d, steps in delays.items()
-            }
-            for ego in egos
+        wanted = {
+            (d, r): (rule, steps)
+            for d, steps in delays.items()
+            for r, rule in rules.items()
+            if rule is not None and (steps == 0 or SUMMARY_BUDGETS[0] <= r <= SUMMARY_BUDGETS[1])
         }
+        warned = {}
+        for ego in egos:
+            drives = _alarm_drives(setup, ego, anomaly, shared["unwarned"][ego.name], which, wanted, workers, progress)
+            warned[ego.name] = {d: {r: drives[d, r] for dd, r in wanted if dd == d} for d in delays}
         reports.append(
             build_report(setup, which, behaviours, {**shared, "alarms": warned}, rules, rate, seed, episodes_per_class)
         )
@@ -322,20 +320,27 @@ def _alarm_drives(
     anomaly: Sequence[Episode],
     unwarned: Sequence[Drive],
     which: int,
-    rule: AlarmRule,
-    delay: int,
+    wanted: Mapping[tuple[float, float], tuple[AlarmRule, int]],
     workers: int,
     progress: bool,
-) -> list[Drive]:
-    """``ego``'s drives warned by ``rule``'s alarms ``delay`` steps late: simulated where an alarm reaches it, the
-    unwarned drive elsewhere (see the module docstring)."""
-    firsts = [first_warned_step(d, which, rule, delay) for d in unwarned]
-    todo = [i for i, k in enumerate(firsts) if k is not None]
-    jobs = [AlarmDrive(which, rule, delay, scores_until(unwarned[i], which, firsts[i])) for i in todo]
-    simulated = run_drives(setup, ego, "alarms", [anomaly[i] for i in todo], jobs, workers, progress)
-    out = [_unscored(d) for d in unwarned]
-    for i, drv in zip(todo, simulated):
-        out[i] = drv
+) -> dict[tuple[float, float], list[Drive]]:
+    """``ego``'s drives warned by detector ``which``'s alarms, per ``(delay [s], budget)`` of ``wanted`` (its rule
+    and the delay in steps): simulated where an alarm reaches the ego (the drives of an episode as one up to their
+    first warnings), the unwarned drive elsewhere (see the module docstring)."""
+    jobs: list[list[tuple[tuple[float, float], AlarmDrive]]] = [[] for _ in unwarned]
+    for key, (rule, delay) in wanted.items():
+        for i, drv in enumerate(unwarned):
+            k = first_warned_step(drv, which, rule, delay)
+            if k is not None:
+                jobs[i].append((key, AlarmDrive(which, rule, delay, k, scores_until(drv, which, k))))
+    todo = [i for i, job in enumerate(jobs) if job]
+    simulated = run_drives(
+        setup, ego, "alarms", [anomaly[i] for i in todo], [[a for _, a in jobs[i]] for i in todo], workers, progress
+    )
+    out = {key: [_unscored(d) for d in unwarned] for key in wanted}
+    for i, drives in zip(todo, simulated):
+        for (key, _), drv in zip(jobs[i], drives):
+            out[key][i] = drv
     return out
 
 

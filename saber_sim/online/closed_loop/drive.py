@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import math
 import sys
 import traceback
@@ -96,6 +97,15 @@ class Drive:
         }
 
 
+@dataclass
+class _Progress:
+    """How far a drive has come: its step, and what it has measured so far."""
+
+    t: int = 0
+    min_ttc: float = math.inf  # [s]
+    speed: float = 0.0  # [m/s] the ego's speeds summed over the steps so far
+
+
 def drive(
     env: DividedHighwayEnv,
     ego: Ego,
@@ -112,24 +122,82 @@ def drive(
     ego.reset(env)
     warning.reset(env)
     rec = recorder(env) if recorder is not None else None
-    min_ttc, speed, t = math.inf, 0.0, 0
-    while True:
-        if rec is not None:
-            rec.record(t)
-        warned, scores = warning.update(env, t)
-        min_ttc = min(min_ttc, time_to_collision(env.vehicle, env.road.vehicles))
-        speed += float(env.vehicle.speed)
-        if env.vehicle.crashed or _over(env, episode):
+    return _drive_on(env, ego, episode, warning, _Progress(), rec)
+
+
+def branched_drives(
+    env: DividedHighwayEnv, ego: Ego, episode: Episode, warnings: Sequence[Alarms], firsts: Sequence[int]
+) -> list[Drive]:
+    """:func:`drive` of ``episode`` with each of ``warnings`` (one detector's alarms), in one simulation.
+
+    ``firsts[i]``: the first step at which ``warnings[i]`` warns the ego about any vehicle. Before
+    it, every one of these drives is the same (the same state, the ego warned about nothing, which
+    :class:`~policies.ego.Ego` asks to act as unwarned): they are driven as one, and each goes its
+    own way from a copy of the simulation at its first warned step.
+    """
+    env.reset(seed=episode.env_seed, options={"config": episode.env_config()})
+    ego.reset(env)
+    for warning in warnings:
+        warning.reset(env)
+    out: list[Drive | None] = [None] * len(warnings)
+    pending = sorted(range(len(warnings)), key=lambda i: firsts[i])
+    shared = _Progress()
+    while pending:
+        while pending and firsts[pending[0]] <= shared.t:
+            i = pending.pop(0)
+            detector = warnings[i].detector  # one model for every copy: its scorer's state is copied, not its weights
+            branch = copy.deepcopy((env, ego, warnings[i]), {id(detector): detector})
+            out[i] = _drive_on(*branch[:2], episode, branch[2], replace(shared))
+        if not pending:
+            break
+        warned, scores = [warnings[i].update(env, shared.t) for i in pending][0]
+        if _measure(env, episode, shared):
+            for i in pending:  # ended before any alarm reached the ego: the unwarned drive
+                out[i] = _result(env, episode, warnings[i], shared)
             break
         env.action_type.act(_act(ego, env, warned, scores))
         env.advance()
-        t += 1
-    out = _drive_of(env, episode, t + 1, min_ttc, speed / (t + 1))
-    if warning.detection_step is not None and out.onset is not None:
-        out.detection_delay = max(0.0, warning.detection_step / env.config["policy_frequency"] - out.onset)
+        shared.t += 1
+    return out
+
+
+def _drive_on(
+    env: DividedHighwayEnv,
+    ego: Ego,
+    episode: Episode,
+    warning: Unwarned | Oracle | Alarms,
+    progress: _Progress,
+    rec: Recorder | None = None,
+) -> Drive:
+    """The rest of a drive from the step ``progress.t`` on (``warning`` has seen the steps before it)."""
+    while True:
+        if rec is not None:
+            rec.record(progress.t)
+        warned, scores = warning.update(env, progress.t)
+        if _measure(env, episode, progress):
+            break
+        env.action_type.act(_act(ego, env, warned, scores))
+        env.advance()
+        progress.t += 1
+    out = _result(env, episode, warning, progress)
     if rec is not None:
         out.table = rec.table() if rec.steps else None
         out.ego_id = rec.ids([env.vehicle])[0]
+    return out
+
+
+def _measure(env: DividedHighwayEnv, episode: Episode, progress: _Progress) -> bool:
+    """Add this step's TTC and speed to ``progress``; whether the drive ends at this step."""
+    progress.min_ttc = min(progress.min_ttc, time_to_collision(env.vehicle, env.road.vehicles))
+    progress.speed += float(env.vehicle.speed)
+    return bool(env.vehicle.crashed) or _over(env, episode)
+
+
+def _result(env: DividedHighwayEnv, episode: Episode, warning, progress: _Progress) -> Drive:
+    steps = progress.t + 1
+    out = _drive_of(env, episode, steps, progress.min_ttc, progress.speed / steps)
+    if warning.detection_step is not None and out.onset is not None:
+        out.detection_delay = max(0.0, warning.detection_step / env.config["policy_frequency"] - out.onset)
     return out
 
 
@@ -211,6 +279,7 @@ class AlarmDrive:
     which: int  # the detector's index in the setup
     rule: AlarmRule
     delay: int  # [steps] the warnings' delay
+    first: int  # the first step its alarms warn the ego, on the unwarned drive
     known: Mapping[int, dict[int, float]]  # step -> per-vehicle scores of the steps equal to the unwarned drive
 
 
@@ -219,13 +288,13 @@ def _drives(
     ego: Ego,
     mode: str,
     episodes: Sequence[Episode],
-    alarms: Sequence[AlarmDrive],
+    alarms: Sequence[Sequence[AlarmDrive]],
     store: Path | None,
     first: int,
 ) -> list:
     """One task: the drives of ``episodes`` by ``ego`` in ``mode`` (``unwarned``: recorded and scored, their rows
-    also written to the parquet file ``store`` with their index from ``first``; ``oracle``; ``alarms``: one
-    :class:`AlarmDrive` per episode)."""
+    also written to the parquet file ``store`` with their index from ``first``; ``oracle``; ``alarms``: per
+    episode its :class:`AlarmDrive` s, of one detector at one delay, driven by :func:`branched_drives`)."""
     if "torch" in sys.modules:
         import torch
 
@@ -238,9 +307,9 @@ def _drives(
         elif mode == "oracle":
             out.append(drive(env, ego, ep, Oracle()))
         else:
-            a = alarms[i]
-            warning = Alarms(setup.detectors[a.which], a.rule, setup.preset.block, a.delay, a.known)
-            out.append(drive(env, ego, ep, warning))
+            block = setup.preset.block
+            warnings = [Alarms(setup.detectors[a.which], a.rule, block, a.delay, a.known) for a in alarms[i]]
+            out.append(branched_drives(env, ego, ep, warnings, [a.first for a in alarms[i]]))
     env.close()
     if mode != "unwarned":
         return out
@@ -255,12 +324,13 @@ def run_drives(
     ego: Ego,
     mode: str,
     episodes: Sequence[Episode],
-    alarms: Sequence[AlarmDrive] = (),
+    alarms: Sequence[Sequence[AlarmDrive]] = (),
     workers: int = 1,
     progress: bool = False,
     store: tuple[Path, str] | None = None,
-) -> list[Drive]:
-    """Drive ``episodes`` with ``ego`` in ``mode`` (see :func:`_drives`) in ``workers`` processes, in episode order.
+) -> list:
+    """Drive ``episodes`` with ``ego`` in ``mode`` (see :func:`_drives`) in ``workers`` processes, in episode order:
+    a :class:`Drive` per episode, or in mode ``alarms`` a list of them (one per :class:`AlarmDrive`).
 
     The result does not depend on ``workers``: every episode carries its own seed. ``store``
     ``(folder, group)``: write the recorded rows of unwarned drives to ``folder/<group>.<first>.parquet``.

@@ -76,6 +76,10 @@ class Alarms:
         self.labels: list[bool] = []  # per step: the acting vehicle's alarm came while it acted abnormally
         self.detection_step: int | None = None
 
+    @property
+    def detector(self) -> Detector:
+        return self.live.detector
+
     def reset(self, env: DividedHighwayEnv) -> None:
         self.live.reset(env)
         self.history, self.labels, self.detection_step = [], [], None
