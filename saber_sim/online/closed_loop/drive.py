@@ -150,7 +150,8 @@ def branched_drives(
             out[i] = _drive_on(*branch[:2], episode, branch[2], replace(shared))
         if not pending:
             break
-        warned, scores = [warnings[i].update(env, shared.t) for i in pending][0]
+        views = [warnings[i].update(env, shared.t) for i in pending]  # every pending warning sees the step
+        warned, scores = views[0]  # warned about nothing yet, as every other one
         if _measure(env, episode, shared):
             for i in pending:  # ended before any alarm reached the ego: the unwarned drive
                 out[i] = _result(env, episode, warnings[i], shared)
@@ -193,7 +194,10 @@ def _measure(env: DividedHighwayEnv, episode: Episode, progress: _Progress) -> b
     return bool(env.vehicle.crashed) or _over(env, episode)
 
 
-def _result(env: DividedHighwayEnv, episode: Episode, warning, progress: _Progress) -> Drive:
+def _result(
+    env: DividedHighwayEnv, episode: Episode, warning: Unwarned | Oracle | Alarms, progress: _Progress
+) -> Drive:
+    """The drive that ends at step ``progress.t``."""
     steps = progress.t + 1
     out = _drive_of(env, episode, steps, progress.min_ttc, progress.speed / steps)
     if warning.detection_step is not None and out.onset is not None:
