@@ -68,7 +68,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         measured = probe_time(cores) / alone
         start = time.perf_counter()
-        status = subprocess.call(command)
+        try:
+            status = subprocess.call(command)
+        except FileNotFoundError:
+            raise SystemExit(f"{command[0]}: no such command; give the command to time after --") from None
         wall = time.perf_counter() - start
     finally:
         for process in spinners:

@@ -182,6 +182,9 @@ def test_the_slow_machine_runs_the_command_beside_spinners_and_passes_its_exit_s
     assert not multiprocessing.active_children()  # the spinners stopped with the command
     with pytest.raises(SystemExit, match="--factor must be at least 1, got 0.5"):
         bench.main(["--factor", "0.5", "--", "true"])
+    with pytest.raises(SystemExit, match="no-such-command-here: no such command; give the command to time after --"):
+        bench.main(["--factor", "1", "--", "no-such-command-here"])
+    assert not multiprocessing.active_children()
 
 
 def test_maads_code_reads_each_scene_with_one_agent_set(tmp_path, monkeypatch):
