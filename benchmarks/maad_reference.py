@@ -445,7 +445,8 @@ def main() -> None:
         raise SystemExit(f"{export}: no MAAD export; generate the dataset with --maad-export")
     code, maad_input = args.out / "maad_code", args.out / "maad_input"
     cut = constant_agents(export, maad_input)
-    print(f"scenes cut to one agent set: {len(cut)} ({sum(cut.values())} frames dropped)")
+    cut_line = f"scenes cut to one agent set for MAAD's code: {len(cut)} ({sum(cut.values())} frames dropped)"
+    print(cut_line)
     scratch_copy(args.maad_repo, code, maad_input, args.epochs)
     state_file = code / "reference_state.json"
     state = json.loads(state_file.read_text()) if state_file.exists() else {}
@@ -489,7 +490,7 @@ def main() -> None:
     report = [
         f"MAAD's code ({args.maad_repo}) and saber-sim on {args.data} (preset {read_meta(args.data)['preset']}), "
         f"{args.epochs} epochs, seed {args.seed}, KDE: {args.kde}; MAAD's STGAE tested at epoch {state['epoch']}; "
-        f"scenes cut to one agent set for MAAD's code: {len(cut)} ({sum(cut.values())} frames dropped)",
+        + cut_line,
         "",
         "Table 1 (saber-sim's metrics on every run's frame scores):",
         "",
