@@ -27,9 +27,9 @@ from saber_sim.online.closed_loop import closed_loop_compare, closed_loop_eval, 
 from saber_sim.online.closed_loop.cache import source_files
 from saber_sim.online.closed_loop.drive import Setup, branched_drives, drive, recorder_of, run_drives
 from saber_sim.online.closed_loop.episodes import plan
-from saber_sim.online.closed_loop.measures import first_warned_step, scores_until
+from saber_sim.online.closed_loop.measures import scores_by_step, warned_at_all
 from saber_sim.online.closed_loop.report import OUTPUTS, closed_loop_markdown, comparison_markdown
-from saber_sim.online.closed_loop.warnings import WARNINGS, Alarms, Oracle, Unwarned, oracle_warning
+from saber_sim.online.closed_loop.warnings import WARNINGS, Alarms, Oracle, Unwarned, Watch, live_scorer, oracle_warning
 from saber_sim.scoring import score_table
 
 pytestmark = pytest.mark.filterwarnings("ignore::UserWarning")
@@ -577,27 +577,42 @@ def test_a_delayed_alarm_raises_the_warned_egos_delay_by_exactly_the_delay():
 DELAYS = (5, 5, 0, 10)  # [steps] the four rules' alarms 1, 1, 0 and 2 s late
 
 
-def _warnings(rules: list[AlarmRule], known: list[dict], block: float) -> list[Alarms]:
-    return [Alarms(CVM(), rule, block, delay, k) for rule, delay, k in zip(rules, DELAYS, known)]
-
-
-def test_drives_simulated_as_one_until_each_ones_first_warning_equal_drives_from_the_start():
+def test_drives_simulated_as_one_while_warned_alike_equal_drives_from_the_start(monkeypatch):
     setup = Setup(get_preset("tiny"), (CVM(),), background_vehicles=1)
     ego = ReactiveEgo()
     episodes = plan(setup.preset, ["wrong_way", "right_spreading"], 1, 0.0, 0, "anomaly")
     env = DividedHighwayEnv(config=setup.env_config(ego))
     rules = [AlarmRule(0.5, threshold, 1.0, {}) for threshold in (1.0, 5.0, 20.0, 1e12)]
+    advanced = [0]
+    advance = DividedHighwayEnv.advance
+
+    def counted(self):
+        advanced[0] += 1
+        advance(self)
+
+    monkeypatch.setattr(DividedHighwayEnv, "advance", counted)
+
+    def branched(watched):
+        """The drives of ``(rule, delay)`` s, and the simulated steps they took."""
+        advanced[0] = 0
+        watches = [Watch(rule, delay) for rule, delay in watched]
+        drives = branched_drives(env, ego, ep, live_scorer(CVM(), setup.preset.block), watches, known)
+        return drives, advanced[0]
+
     for ep in episodes:
         (unwarned,) = run_drives(setup, ego, "unwarned", [ep])
-        firsts = [first_warned_step(unwarned, 0, rule, delay) for rule, delay in zip(rules, DELAYS)]
-        assert None not in firsts[:3] and len(set(firsts[:3])) == 3 and firsts[3] is None  # branches at three steps
-        firsts[3] = unwarned.steps  # never warned: the trunk's own end
-        known = [scores_until(unwarned, 0, k) for k in firsts]
-        branched = branched_drives(env, ego, ep, _warnings(rules, known, setup.preset.block), firsts)
-        alone = [drive(env, ego, ep, w) for w in _warnings(rules, known, setup.preset.block)]
-        assert [d.to_json() for d in branched] == [d.to_json() for d in alone]
-        assert branched[3].to_json() == unwarned.to_json()
-        assert branched[0].detection_delay is not None and branched[0].to_json() != branched[3].to_json()
+        assert warned_at_all(unwarned, 0, list(zip(rules, DELAYS))) == [True, True, True, False]
+        known = scores_by_step(unwarned, 0)
+        together, steps = branched(list(zip(rules, DELAYS)))
+        block = setup.preset.block
+        alone = [drive(env, ego, ep, Alarms(CVM(), rule, block, delay)) for rule, delay in zip(rules, DELAYS)]
+        assert [d.to_json() for d in together] == [d.to_json() for d in alone]
+        assert together[3].to_json() == unwarned.to_json()  # never warned: the unwarned drive
+        assert together[0].detection_delay is not None and together[0].to_json() != together[3].to_json()
+        assert steps < unwarned.steps - 1 + sum(d.steps - 1 for d in alone[:3])  # the common stretch shared
+        twice, again = branched([*zip(rules, DELAYS), (rules[0], DELAYS[0])])  # the first rule again: warned alike
+        assert [d.to_json() for d in twice] == [d.to_json() for d in (*together, together[0])]
+        assert again == steps  # and simulated once
 
 
 def test_several_detectors_in_one_run_give_each_detectors_results_alone(tiny_reports):

@@ -31,6 +31,7 @@ class StepView:
     """What the live scorer saw at one step."""
 
     scores: dict[int, float]  # {vehicle_id: causal score} of the vehicles with T' steps
+    regimes: dict[int, int]  # {vehicle_id: driving regime index} of the step's vehicles (saber_sim.features.regime)
     alarmed: list[int]  # sorted ids in alarm after this step (empty without a rule)
     raised: list[int]  # sorted ids whose alarm was raised at this step
     label: int  # ground truth: the frame label, max over vehicles
@@ -168,7 +169,7 @@ class LiveScorer:
         self, scores: dict[int, float], regimes: dict[int, int], label: int, acting: int | None, behaviour: str
     ) -> StepView:
         alarmed, raised = self.monitor.update(scores, regimes) if self.monitor is not None else ([], [])
-        return StepView(scores, alarmed, raised, label, acting, behaviour)
+        return StepView(scores, regimes, alarmed, raised, label, acting, behaviour)
 
     def buffer_sizes(self) -> dict[str, int]:
         """What the scorer holds now, for memory monitoring: tracks, buffered steps, remembered vehicles."""

@@ -77,9 +77,9 @@ from saber_sim.online.closed_loop.cache import (
     table_files,
     write_records,
 )
-from saber_sim.online.closed_loop.drive import BACKGROUND_VEHICLES, AlarmDrive, Drive, Setup, run_drives
+from saber_sim.online.closed_loop.drive import BACKGROUND_VEHICLES, AlarmDrives, Drive, Setup, run_drives
 from saber_sim.online.closed_loop.episodes import ONSET, Episode, plan
-from saber_sim.online.closed_loop.measures import calibrate_rules, first_warned_step, scores_until
+from saber_sim.online.closed_loop.measures import calibrate_rules, scores_by_step, warned_at_all
 from saber_sim.online.closed_loop.report import build_report
 from saber_sim.online.closed_loop.summary import SUMMARY_BUDGETS
 from saber_sim.util.atomic import atomic_dir, check_output_dir
@@ -325,21 +325,23 @@ def _alarm_drives(
     progress: bool,
 ) -> dict[tuple[float, float], list[Drive]]:
     """``ego``'s drives warned by detector ``which``'s alarms, per ``(delay [s], budget)`` of ``wanted`` (its rule
-    and the delay in steps): simulated where an alarm reaches the ego (the drives of an episode as one up to their
-    first warnings), the unwarned drive elsewhere (see the module docstring)."""
-    jobs: list[list[tuple[tuple[float, float], AlarmDrive]]] = [[] for _ in unwarned]
-    for key, (rule, delay) in wanted.items():
-        for i, drv in enumerate(unwarned):
-            k = first_warned_step(drv, which, rule, delay)
-            if k is not None:
-                jobs[i].append((key, AlarmDrive(which, rule, delay, k, scores_until(drv, which, k))))
+    and the delay in steps): simulated where an alarm reaches the ego (the drives of an episode as one while they
+    are warned alike), the unwarned drive elsewhere (see the module docstring)."""
+    keys, rules = list(wanted), list(wanted.values())
+    jobs = [[k for k, hit in zip(keys, warned_at_all(drv, which, rules)) if hit] for drv in unwarned]
     todo = [i for i, job in enumerate(jobs) if job]
     simulated = run_drives(
-        setup, ego, "alarms", [anomaly[i] for i in todo], [[a for _, a in jobs[i]] for i in todo], workers, progress
+        setup,
+        ego,
+        "alarms",
+        [anomaly[i] for i in todo],
+        [AlarmDrives(which, tuple(wanted[k] for k in jobs[i]), scores_by_step(unwarned[i], which)) for i in todo],
+        workers,
+        progress,
     )
     out = {key: [_unscored(d) for d in unwarned] for key in wanted}
     for i, drives in zip(todo, simulated):
-        for (key, _), drv in zip(jobs[i], drives):
+        for key, drv in zip(jobs[i], drives):
             out[key][i] = drv
     return out
 

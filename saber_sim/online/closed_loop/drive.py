@@ -23,8 +23,9 @@ from saber_sim.features import regime
 from saber_sim.models.base import Detector
 from saber_sim.online.alarms import AlarmRule
 from saber_sim.online.closed_loop.episodes import Episode
-from saber_sim.online.closed_loop.warnings import Alarms, Oracle, Unwarned
+from saber_sim.online.closed_loop.warnings import Alarms, Oracle, Unwarned, Warned, Watch, live_scorer
 from saber_sim.online.safety import time_to_collision
+from saber_sim.online.scorer import LiveScorer
 from saber_sim.scoring import score_table
 from saber_sim.util.atomic import write_parquet
 from saber_sim.util.backends import Backend, run_tasks
@@ -126,40 +127,84 @@ def drive(
 
 
 def branched_drives(
-    env: DividedHighwayEnv, ego: Ego, episode: Episode, warnings: Sequence[Alarms], firsts: Sequence[int]
+    env: DividedHighwayEnv,
+    ego: Ego,
+    episode: Episode,
+    live: LiveScorer,
+    watches: Sequence[Watch],
+    known: Mapping[int, dict[int, float]],
 ) -> list[Drive]:
-    """:func:`drive` of ``episode`` with each of ``warnings`` (one detector's alarms), in one simulation.
+    """:func:`drive` of ``episode`` warned by each of ``watches`` (rules on one detector's scores), in few simulations.
 
-    ``firsts[i]``: the first step at which ``warnings[i]`` warns the ego about any vehicle. Before
-    it, every one of these drives is the same (the same state, the ego warned about nothing, which
-    :class:`~policies.ego.Ego` asks to act as unwarned): they are driven as one, and each goes its
-    own way from a copy of the simulation at its first warned step.
+    Drives whose ego has been warned alike at every step so far (about the same vehicles with
+    the same scores, or about nothing, where :class:`~policies.ego.Ego` acts as unwarned whatever
+    the scores) are in the same state: they are simulated as one, scored once by ``live``, and a
+    drive goes its own way from a copy of the simulation at the first step its warning differs.
+    ``known``: the unwarned drive's per-vehicle scores by step, taken while a simulation still is it.
     """
     env.reset(seed=episode.env_seed, options={"config": episode.env_config()})
     ego.reset(env)
-    for warning in warnings:
-        warning.reset(env)
-    out: list[Drive | None] = [None] * len(warnings)
-    pending = sorted(range(len(warnings)), key=lambda i: firsts[i])
-    shared = _Progress()
-    while pending:
-        while pending and firsts[pending[0]] <= shared.t:
-            i = pending.pop(0)
-            detector = warnings[i].detector  # one model for every copy: its scorer's state is copied, not its weights
-            branch = copy.deepcopy((env, ego, warnings[i]), {id(detector): detector})
-            out[i] = _drive_on(*branch[:2], episode, branch[2], replace(shared))
-        if not pending:
-            break
-        views = [warnings[i].update(env, shared.t) for i in pending]  # every pending warning sees the step
-        warned, scores = views[0]  # warned about nothing yet, as every other one
-        if _measure(env, episode, shared):
-            for i in pending:  # ended before any alarm reached the ego: the unwarned drive
-                out[i] = _result(env, episode, warnings[i], shared)
-            break
-        env.action_type.act(_act(ego, env, warned, scores))
-        env.advance()
-        shared.t += 1
+    live.reset(env)
+    for watch in watches:
+        watch.reset()
+    out: list[Drive | None] = [None] * len(watches)
+    todo = [_Branch(env, ego, live, list(range(len(watches))), _Progress())]
+    while todo:
+        branch = todo.pop()
+        while True:
+            if branch.warned is not None:
+                branch.env.action_type.act(_act(branch.ego, branch.env, *branch.warned))
+                branch.env.advance()
+                branch.progress.t += 1
+            if _see_step(branch, episode, watches, known, todo, out):
+                break
     return out
+
+
+@dataclass
+class _Branch:
+    """One simulation of :func:`branched_drives`: the drives of ``members`` (indices of its watches) while alike."""
+
+    env: DividedHighwayEnv
+    ego: Ego
+    live: LiveScorer
+    members: list[int]
+    progress: _Progress
+    unwarned: bool = True  # still the unwarned drive: its known scores hold
+    warned: Warned | None = None  # what the ego acts on at the step seen last
+
+
+def _see_step(
+    branch: _Branch,
+    episode: Episode,
+    watches: Sequence[Watch],
+    known: Mapping[int, dict[int, float]],
+    todo: list[_Branch],
+    out: list[Drive | None],
+) -> bool:
+    """Score and measure ``branch``'s step, and split off its members warned otherwise (onto ``todo``).
+
+    Returns whether the drive ends at this step (its members' drives then written to ``out``).
+    """
+    t = branch.progress.t
+    view = branch.live.observe(t, known.get(t) if branch.unwarned else None)
+    seen = {i: watches[i].see(view, t) for i in branch.members}
+    if _measure(branch.env, episode, branch.progress):
+        for i in branch.members:
+            out[i] = _result(branch.env, episode, watches[i], branch.progress)
+        return True
+    alike: dict[object, list[int]] = {}
+    for i in branch.members:
+        warned, scores = seen[i]
+        alike.setdefault((warned, tuple(sorted(scores.items()))) if warned else None, []).append(i)
+    (key, members), *others = alike.items()
+    detector = branch.live.detector  # one model for every copy: its scorer's state is copied, not its weights
+    for other, group in others:
+        env, ego, live = copy.deepcopy((branch.env, branch.ego, branch.live), {id(detector): detector})
+        unwarned = branch.unwarned and other is None
+        todo.append(_Branch(env, ego, live, group, replace(branch.progress), unwarned, seen[group[0]]))
+    branch.members, branch.unwarned, branch.warned = members, branch.unwarned and key is None, seen[members[0]]
+    return False
 
 
 def _drive_on(
@@ -195,7 +240,7 @@ def _measure(env: DividedHighwayEnv, episode: Episode, progress: _Progress) -> b
 
 
 def _result(
-    env: DividedHighwayEnv, episode: Episode, warning: Unwarned | Oracle | Alarms, progress: _Progress
+    env: DividedHighwayEnv, episode: Episode, warning: Unwarned | Oracle | Alarms | Watch, progress: _Progress
 ) -> Drive:
     """The drive that ends at step ``progress.t``."""
     steps = progress.t + 1
@@ -277,14 +322,12 @@ def _scores(detector: Detector, preset: Preset, drv: Drive) -> pd.DataFrame:
 
 
 @dataclass(frozen=True)
-class AlarmDrive:
-    """What an alarm-warned drive needs besides its episode: the detector, its rule, the delay and the known prefix."""
+class AlarmDrives:
+    """An episode's alarm-warned drives: one detector's rules, each with its delay, and the unwarned drive's scores."""
 
     which: int  # the detector's index in the setup
-    rule: AlarmRule
-    delay: int  # [steps] the warnings' delay
-    first: int  # the first step its alarms warn the ego, on the unwarned drive
-    known: Mapping[int, dict[int, float]]  # step -> per-vehicle scores of the steps equal to the unwarned drive
+    rules: tuple[tuple[AlarmRule, int], ...]  # per drive: the rule and its warnings' delay [steps]
+    known: Mapping[int, dict[int, float]]  # step -> per-vehicle scores of the episode's unwarned drive
 
 
 def _drives(
@@ -292,13 +335,13 @@ def _drives(
     ego: Ego,
     mode: str,
     episodes: Sequence[Episode],
-    alarms: Sequence[Sequence[AlarmDrive]],
+    alarms: Sequence[AlarmDrives],
     store: Path | None,
     first: int,
 ) -> list:
     """One task: the drives of ``episodes`` by ``ego`` in ``mode`` (``unwarned``: recorded and scored, their rows
     also written to the parquet file ``store`` with their index from ``first``; ``oracle``; ``alarms``: per
-    episode its :class:`AlarmDrive` s, of one detector at one delay, driven by :func:`branched_drives`)."""
+    episode its :class:`AlarmDrives`, driven by :func:`branched_drives`)."""
     if "torch" in sys.modules:
         import torch
 
@@ -311,9 +354,9 @@ def _drives(
         elif mode == "oracle":
             out.append(drive(env, ego, ep, Oracle()))
         else:
-            block = setup.preset.block
-            warnings = [Alarms(setup.detectors[a.which], a.rule, block, a.delay, a.known) for a in alarms[i]]
-            out.append(branched_drives(env, ego, ep, warnings, [a.first for a in alarms[i]]))
+            job = alarms[i]
+            live = live_scorer(setup.detectors[job.which], setup.preset.block)
+            out.append(branched_drives(env, ego, ep, live, [Watch(rule, d) for rule, d in job.rules], job.known))
     env.close()
     if mode != "unwarned":
         return out
@@ -328,13 +371,13 @@ def run_drives(
     ego: Ego,
     mode: str,
     episodes: Sequence[Episode],
-    alarms: Sequence[Sequence[AlarmDrive]] = (),
+    alarms: Sequence[AlarmDrives] = (),
     workers: int = 1,
     progress: bool = False,
     store: tuple[Path, str] | None = None,
 ) -> list:
     """Drive ``episodes`` with ``ego`` in ``mode`` (see :func:`_drives`) in ``workers`` processes, in episode order:
-    a :class:`Drive` per episode, or in mode ``alarms`` a list of them (one per :class:`AlarmDrive`).
+    a :class:`Drive` per episode, or in mode ``alarms`` a list of them (one per rule of its :class:`AlarmDrives`).
 
     The result does not depend on ``workers``: every episode carries its own seed. ``store``
     ``(folder, group)``: write the recorded rows of unwarned drives to ``folder/<group>.<first>.parquet``.

@@ -16,24 +16,25 @@ from saber_sim.util.errors import UserError
 def streams(
     drives: Sequence[Drive], which: int = 0, acting_only: bool = False
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``(scores, labels, regimes)`` ``(streams, steps)`` of detector ``which``: one row per (drive, vehicle), NaN
-    / -1 / 0 where absent."""
-    rows_s, rows_l, rows_r = [], [], []
+    """``(scores, labels, regimes)`` ``(streams, steps)`` of detector ``which``: one row per (drive, vehicle), in
+    drive order and by vehicle id within a drive, NaN / -1 / 0 where absent."""
     width = max((d.steps for d in drives), default=0)
+    rows, columns, values, count = [], [], [], 0
     for d in drives:
         df = d.scores[which]
-        if acting_only:
-            df = df[df["vehicle_id"] == SUBJECT_VID]
-        for _, g in df.groupby("vehicle_id", sort=True):
-            s, lab, reg = np.full(width, np.nan), np.full(width, -1), np.zeros(width, int)
-            t = g["t"].to_numpy(int)
-            s[t], lab[t], reg[t] = g["score"].to_numpy(float), g["label"].to_numpy(int), g["regime"].to_numpy(int)
-            rows_s.append(s)
-            rows_l.append(lab)
-            rows_r.append(reg)
-    if not rows_s:
-        return np.zeros((0, width)), np.zeros((0, width), int), np.zeros((0, width), int)
-    return np.vstack(rows_s), np.vstack(rows_l), np.vstack(rows_r)
+        vid = df["vehicle_id"].to_numpy(np.int64)
+        keep = vid == SUBJECT_VID if acting_only else np.ones(len(vid), bool)
+        ids, row = np.unique(vid[keep], return_inverse=True)
+        rows.append(row + count)
+        columns.append(df["t"].to_numpy(np.int64)[keep])
+        values.append(df[["score", "label", "regime"]].to_numpy(float)[keep])
+        count += len(ids)
+    scores, labels = np.full((count, width), np.nan), np.full((count, width), -1)
+    regimes = np.zeros((count, width), int)
+    if count:
+        r, t, v = np.concatenate(rows), np.concatenate(columns), np.concatenate(values)
+        scores[r, t], labels[r, t], regimes[r, t] = v[:, 0], v[:, 1].astype(int), v[:, 2].astype(int)
+    return scores, labels, regimes
 
 
 def hours_of(drives: Sequence[Drive]) -> float:
@@ -59,21 +60,24 @@ def detections(
     return out
 
 
-def first_warned_step(drv: Drive, which: int, rule: AlarmRule, delay: int) -> int | None:
-    """The first step at which ``rule``'s alarms on detector ``which`` warn an ego ``delay`` steps late, on the
-    recorded drive ``drv`` (any vehicle in alarm); None: never."""
+def warned_at_all(drv: Drive, which: int, rules: Sequence[tuple[AlarmRule, int]]) -> list[bool]:
+    """Per ``(rule, delay [steps])``: whether its alarms on detector ``which`` reach an ego on the recorded drive
+    ``drv`` at all (any vehicle in alarm, ``delay`` steps late, before the drive ends)."""
     scores, _, regimes = streams([drv], which)
     if not len(scores):
-        return None
-    steps = np.nonzero(rule.in_alarm(scores, regimes).any(axis=0))[0]
-    return int(steps[0]) + delay if len(steps) and steps[0] + delay < drv.steps else None
+        return [False] * len(rules)
+    out = []
+    for rule, delay in rules:
+        steps = np.nonzero(rule.in_alarm(scores, regimes).any(axis=0))[0]
+        out.append(bool(len(steps)) and steps[0] + delay < drv.steps)
+    return out
 
 
-def scores_until(drv: Drive, which: int, last: int) -> dict[int, dict[int, float]]:
-    """Detector ``which``'s per-vehicle scores of the recorded drive ``drv`` at steps 0..``last``, by step."""
+def scores_by_step(drv: Drive, which: int) -> dict[int, dict[int, float]]:
+    """Detector ``which``'s per-vehicle scores of the recorded drive ``drv``, by step (every step of it)."""
     df = drv.scores[which]
-    df = df[(df["t"] <= last) & df["score"].notna()]
-    out: dict[int, dict[int, float]] = {t: {} for t in range(last + 1)}
+    df = df[df["score"].notna()]
+    out: dict[int, dict[int, float]] = {t: {} for t in range(drv.steps)}
     for t, vid, score in zip(df["t"].to_numpy(int), df["vehicle_id"].to_numpy(int), df["score"].to_numpy(float)):
         out[int(t)][int(vid)] = float(score)
     return out

@@ -7,8 +7,8 @@ from collections.abc import Mapping
 from envs.divided_highway import SUBJECT_VID, DividedHighwayEnv
 from policies.behaviour import NORMAL
 from saber_sim.models.base import Detector
-from saber_sim.online.alarms import AlarmRule
-from saber_sim.online.scorer import LiveScorer
+from saber_sim.online.alarms import AlarmMonitor, AlarmRule
+from saber_sim.online.scorer import LiveScorer, StepView
 
 #: the three ways every ego is driven: warned about nothing, by a detector's alarms, by the ground truth
 WARNINGS = ("unwarned", "alarms", "oracle")
@@ -50,15 +50,49 @@ def oracle_warning(env: DividedHighwayEnv) -> frozenset[int]:
     return frozenset({acting.vid}) if now >= onset - 1e-9 and acting.behaviour.label(now) != NORMAL else frozenset()
 
 
-class Alarms:
-    """A detector's alarms, scored live, optionally ``delay`` steps late.
+class Watch:
+    """One alarm rule applied to a live scorer's steps, its warnings ``delay`` steps late.
 
     The ego at step t is warned about the vehicles in alarm at step ``t - delay`` (and gets that
-    step's scores). ``known`` maps a step to its per-vehicle scores where the drive is known to
-    equal a recorded one (up to the first step an alarm reaches the ego: before it, every ego
-    drives as unwarned): those steps are not scored again. :attr:`detection_step` is the first
-    step at which the acting vehicle's alarm reaches the ego, counting only alarms raised
-    while its label is not normal (None: none).
+    step's scores). :attr:`detection_step` is the first step at which the acting vehicle's alarm
+    reaches the ego, counting only alarms raised while its label is not normal (None: none).
+    """
+
+    def __init__(self, rule: AlarmRule, delay: int = 0) -> None:
+        self.monitor = AlarmMonitor(rule)
+        self.delay = delay
+        self.history: list[Warned] = []
+        self.labels: list[bool] = []  # per step: the acting vehicle's alarm came while it acted abnormally
+        self.detection_step: int | None = None
+
+    def reset(self) -> None:
+        self.monitor.reset()
+        self.history, self.labels, self.detection_step = [], [], None
+
+    def see(self, view: StepView, t: int) -> Warned:
+        """What the ego is warned about at step ``t``, the live scorer having seen it as ``view``."""
+        alarmed, _ = self.monitor.update(view.scores, view.regimes)
+        self.history.append((frozenset(alarmed), view.scores))
+        self.labels.append(view.acting == SUBJECT_VID and view.label != NORMAL and SUBJECT_VID in alarmed)
+        if t < self.delay:
+            return NOTHING
+        warned = self.history[t - self.delay]
+        if self.detection_step is None and self.labels[t - self.delay]:
+            self.detection_step = t
+        return warned
+
+
+def live_scorer(detector: Detector, block: float) -> LiveScorer:
+    """The live scorer of an alarm-warned drive: every vehicle recorded, all but the ego scored, no rule of its own."""
+    return LiveScorer(detector, block=block, score_ego=False)
+
+
+class Alarms:
+    """A detector's alarms under one rule, scored live, optionally ``delay`` steps late (see :class:`Watch`).
+
+    ``known`` maps a step to its per-vehicle scores where the drive is known to equal a recorded
+    one (up to the first step an alarm reaches the ego: before it, every ego drives as
+    unwarned): those steps are not scored again.
     """
 
     def __init__(
@@ -69,28 +103,21 @@ class Alarms:
         delay: int = 0,
         known: Mapping[int, dict[int, float]] | None = None,
     ) -> None:
-        self.live = LiveScorer(detector, block=block, score_ego=False, alarm=rule)
-        self.delay = delay
+        self.live = live_scorer(detector, block)
+        self.watch = Watch(rule, delay)
         self.known = known or {}
-        self.history: list[Warned] = []
-        self.labels: list[bool] = []  # per step: the acting vehicle's alarm came while it acted abnormally
-        self.detection_step: int | None = None
 
     @property
-    def detector(self) -> Detector:
-        return self.live.detector
+    def history(self) -> list[Warned]:
+        return self.watch.history
+
+    @property
+    def detection_step(self) -> int | None:
+        return self.watch.detection_step
 
     def reset(self, env: DividedHighwayEnv) -> None:
         self.live.reset(env)
-        self.history, self.labels, self.detection_step = [], [], None
+        self.watch.reset()
 
     def update(self, env: DividedHighwayEnv, t: int) -> Warned:
-        view = self.live.observe(t, self.known.get(t))
-        self.history.append((frozenset(view.alarmed), view.scores))
-        self.labels.append(view.acting == SUBJECT_VID and view.label != NORMAL and SUBJECT_VID in view.alarmed)
-        if t < self.delay:
-            return NOTHING
-        warned = self.history[t - self.delay]
-        if self.detection_step is None and self.labels[t - self.delay]:
-            self.detection_step = t
-        return warned
+        return self.watch.see(self.live.observe(t, self.known.get(t)), t)
