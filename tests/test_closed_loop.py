@@ -593,26 +593,32 @@ def test_drives_simulated_as_one_while_warned_alike_equal_drives_from_the_start(
     monkeypatch.setattr(DividedHighwayEnv, "advance", counted)
 
     def branched(watched):
-        """The drives of ``(rule, delay)`` s, and the simulated steps they took."""
+        """The drives of ``(rule, delay, detector)`` s (two CVM objects), and the simulated steps they took."""
         advanced[0] = 0
-        watches = [Watch(rule, delay) for rule, delay in watched]
-        drives = branched_drives(env, ego, ep, live_scorer(CVM(), setup.preset.block), watches, known)
+        watches = [Watch(rule, delay) for rule, delay, _ in watched]
+        scorers = [live_scorer(CVM(), setup.preset.block) for _ in range(2)]
+        of = [k for _, _, k in watched]
+        drives = branched_drives(env, ego, ep, scorers, watches, of, [known, known])
         return drives, advanced[0]
 
+    block = setup.preset.block
     for ep in episodes:
         (unwarned,) = run_drives(setup, ego, "unwarned", [ep])
         assert warned_at_all(unwarned, 0, list(zip(rules, DELAYS))) == [True, True, True, False]
         known = scores_by_step(unwarned, 0)
-        together, steps = branched(list(zip(rules, DELAYS)))
-        block = setup.preset.block
+        together, steps = branched([(rule, delay, 0) for rule, delay in zip(rules, DELAYS)])
         alone = [drive(env, ego, ep, Alarms(CVM(), rule, block, delay)) for rule, delay in zip(rules, DELAYS)]
         assert [d.to_json() for d in together] == [d.to_json() for d in alone]
         assert together[3].to_json() == unwarned.to_json()  # never warned: the unwarned drive
         assert together[0].detection_delay is not None and together[0].to_json() != together[3].to_json()
         assert steps < unwarned.steps - 1 + sum(d.steps - 1 for d in alone[:3])  # the common stretch shared
-        twice, again = branched([*zip(rules, DELAYS), (rules[0], DELAYS[0])])  # the first rule again: warned alike
+        # the first rule again on the other detector (the same scores): warned alike, simulated once
+        twice, again = branched([*((rule, delay, 0) for rule, delay in zip(rules, DELAYS)), (rules[0], DELAYS[0], 1)])
         assert [d.to_json() for d in twice] == [d.to_json() for d in (*together, together[0])]
-        assert again == steps  # and simulated once
+        assert again == steps
+        other = AlarmRule(0.5, 2.0, 1.0, {})  # a rule of the other detector only
+        (mixed, _), (own, _) = (branched([(rules[1], 0, 0), (other, 0, 1)]), branched([(other, 0, 0)]))
+        assert mixed[1].to_json() == own[0].to_json() == drive(env, ego, ep, Alarms(CVM(), other, block)).to_json()
 
 
 def test_several_detectors_in_one_run_give_each_detectors_results_alone(tiny_reports):

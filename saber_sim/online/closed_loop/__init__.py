@@ -22,9 +22,11 @@ from onset while the behaviour acts, the **oracle**: the best any detector could
 episodes are driven unwarned by the first ego. Unwarned and oracle drives do not depend on
 any detector: they are driven once for every detector of a run, and with ``cache`` once for
 every run with the same settings. An alarm-warned drive equals the unwarned one up to the
-first step an alarm reaches the ego; one detector's alarm-warned drives of an episode (every
-budget and delay) are simulated as one from the start, each copied off at its first warned step
-and scored live from there, and a drive no alarm ever reaches is taken as the unwarned drive.
+first step an alarm reaches the ego; the alarm-warned drives of an episode (every detector,
+budget and delay) are simulated as one while their ego is warned alike (about the same vehicles
+with the same scores, or about nothing), each detector scoring each step once, with the recorded
+scores while that simulation still is the unwarned drive and live after it; each is copied off at
+the first step its warning differs, and a drive no alarm ever reaches is taken as the unwarned drive.
 
 Alarms. The rule (:mod:`saber_sim.online.alarms`) is calibrated on the calibration episodes'
 causal per-vehicle scores, per driving regime by default (each regime its own reference), to
@@ -226,27 +228,40 @@ def closed_loop_compare(
         "normal_hours": normal_hours,
     }
     shared = _shared_drives(setup, egos, behaviours, anomaly, sizes, workers, progress, Path(cache) if cache else None)
-    reports = []
+    rules_of, wanted = [], []
     for which, alarm in enumerate(alarms):
         rules = calibrate_rules(
             setup, which, shared["calibration"], rates, seed, behaviours, per_regime, reference_quantile, spike_share
         )
         if alarm is not None:
             rules[rate] = alarm
-        wanted = {
-            (d, r): (rule, steps)
-            for d, steps in delays.items()
-            for r, rule in rules.items()
-            if rule is not None and (steps == 0 or SUMMARY_BUDGETS[0] <= r <= SUMMARY_BUDGETS[1])
-        }
-        warned = {}
-        for ego in egos:
-            drives = _alarm_drives(setup, ego, anomaly, shared["unwarned"][ego.name], which, wanted, workers, progress)
-            warned[ego.name] = {d: {r: drives[d, r] for dd, r in wanted if dd == d} for d in delays}
-        reports.append(
-            build_report(setup, which, behaviours, {**shared, "alarms": warned}, rules, rate, seed, episodes_per_class)
+        rules_of.append(rules)
+        wanted.append(
+            {
+                (d, r): (rule, steps)
+                for d, steps in delays.items()
+                for r, rule in rules.items()
+                if rule is not None and (steps == 0 or SUMMARY_BUDGETS[0] <= r <= SUMMARY_BUDGETS[1])
+            }
         )
-    return reports
+    warned: list[dict] = [{} for _ in detectors]
+    for ego in egos:
+        drives = _alarm_drives(setup, ego, anomaly, shared["unwarned"][ego.name], wanted, workers, progress)
+        for which, want in enumerate(wanted):
+            warned[which][ego.name] = {d: {r: drives[which][d, r] for dd, r in want if dd == d} for d in delays}
+    return [
+        build_report(
+            setup,
+            which,
+            behaviours,
+            {**shared, "alarms": warned[which]},
+            rules,
+            rate,
+            seed,
+            episodes_per_class,
+        )
+        for which, rules in enumerate(rules_of)
+    ]
 
 
 def _shared_drives(
@@ -319,30 +334,31 @@ def _alarm_drives(
     ego: Ego,
     anomaly: Sequence[Episode],
     unwarned: Sequence[Drive],
-    which: int,
-    wanted: Mapping[tuple[float, float], tuple[AlarmRule, int]],
+    wanted: Sequence[Mapping[tuple[float, float], tuple[AlarmRule, int]]],
     workers: int,
     progress: bool,
-) -> dict[tuple[float, float], list[Drive]]:
-    """``ego``'s drives warned by detector ``which``'s alarms, per ``(delay [s], budget)`` of ``wanted`` (its rule
-    and the delay in steps): simulated where an alarm reaches the ego (the drives of an episode as one while they
-    are warned alike), the unwarned drive elsewhere (see the module docstring)."""
-    keys, rules = list(wanted), list(wanted.values())
-    jobs = [[k for k, hit in zip(keys, warned_at_all(drv, which, rules)) if hit] for drv in unwarned]
+) -> list[dict[tuple[float, float], list[Drive]]]:
+    """Per detector, ``ego``'s drives warned by its alarms, per ``(delay [s], budget)`` of ``wanted[which]`` (its
+    rule and the delay in steps): simulated where an alarm reaches the ego (the drives of an episode, of every
+    detector, as one while they are warned alike), the unwarned drive elsewhere (see the module docstring)."""
+    jobs: list[list[tuple[int, tuple[float, float]]]] = [[] for _ in unwarned]  # per episode: (detector, key)
+    for which, want in enumerate(wanted):
+        keys, rules = list(want), list(want.values())
+        for i, drv in enumerate(unwarned):
+            jobs[i] += [(which, k) for k, hit in zip(keys, warned_at_all(drv, which, rules)) if hit]
     todo = [i for i, job in enumerate(jobs) if job]
-    simulated = run_drives(
-        setup,
-        ego,
-        "alarms",
-        [anomaly[i] for i in todo],
-        [AlarmDrives(which, tuple(wanted[k] for k in jobs[i]), scores_by_step(unwarned[i], which)) for i in todo],
-        workers,
-        progress,
-    )
-    out = {key: [_unscored(d) for d in unwarned] for key in wanted}
+    tasks = [
+        AlarmDrives(
+            tuple((w, *wanted[w][k]) for w, k in jobs[i]),
+            {w: scores_by_step(unwarned[i], w) for w in sorted({w for w, _ in jobs[i]})},
+        )
+        for i in todo
+    ]
+    simulated = run_drives(setup, ego, "alarms", [anomaly[i] for i in todo], tasks, workers, progress)
+    out = [{key: [_unscored(d) for d in unwarned] for key in want} for want in wanted]
     for i, drives in zip(todo, simulated):
-        for key, drv in zip(jobs[i], drives):
-            out[key][i] = drv
+        for (which, key), drv in zip(jobs[i], drives):
+            out[which][key][i] = drv
     return out
 
 

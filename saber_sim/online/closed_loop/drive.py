@@ -130,25 +130,30 @@ def branched_drives(
     env: DividedHighwayEnv,
     ego: Ego,
     episode: Episode,
-    live: LiveScorer,
+    scorers: Sequence[LiveScorer],
     watches: Sequence[Watch],
-    known: Mapping[int, dict[int, float]],
+    of: Sequence[int],
+    known: Sequence[Mapping[int, dict[int, float]]],
 ) -> list[Drive]:
-    """:func:`drive` of ``episode`` warned by each of ``watches`` (rules on one detector's scores), in few simulations.
+    """:func:`drive` of ``episode`` warned by each of ``watches``, in few simulations.
 
-    Drives whose ego has been warned alike at every step so far (about the same vehicles with
-    the same scores, or about nothing, where :class:`~policies.ego.Ego` acts as unwarned whatever
-    the scores) are in the same state: they are simulated as one, scored once by ``live``, and a
-    drive goes its own way from a copy of the simulation at the first step its warning differs.
-    ``known``: the unwarned drive's per-vehicle scores by step, taken while a simulation still is it.
+    ``watches[i]`` applies its rule to the scores of ``scorers[of[i]]`` (detectors' live
+    scorers), whose per-vehicle scores of the unwarned drive are ``known[of[i]]`` by step. Drives
+    whose ego has been warned alike at every step so far (about the same vehicles with the same
+    scores, or about nothing, where :class:`~policies.ego.Ego` acts as unwarned whatever the
+    scores) are in the same state: they are simulated as one and each detector scores the step
+    once (with the known scores while the simulation still is the unwarned drive, live after
+    it); a drive goes its own way from a copy of the simulation at the first step its warning differs.
     """
     env.reset(seed=episode.env_seed, options={"config": episode.env_config()})
     ego.reset(env)
-    live.reset(env)
+    for live in scorers:
+        live.reset(env)
     for watch in watches:
         watch.reset()
     out: list[Drive | None] = [None] * len(watches)
-    todo = [_Branch(env, ego, live, list(range(len(watches))), _Progress())]
+    todo = [_Branch(env, ego, dict(enumerate(scorers)), list(range(len(watches))), _Progress())]
+    steps = _Steps(episode, watches, of, known, todo, out)
     while todo:
         branch = todo.pop()
         while True:
@@ -156,7 +161,7 @@ def branched_drives(
                 branch.env.action_type.act(_act(branch.ego, branch.env, *branch.warned))
                 branch.env.advance()
                 branch.progress.t += 1
-            if _see_step(branch, episode, watches, known, todo, out):
+            if steps.see(branch):
                 break
     return out
 
@@ -167,44 +172,52 @@ class _Branch:
 
     env: DividedHighwayEnv
     ego: Ego
-    live: LiveScorer
+    live: dict[int, LiveScorer]  # the scorers its members watch, by index
     members: list[int]
     progress: _Progress
     unwarned: bool = True  # still the unwarned drive: its known scores hold
     warned: Warned | None = None  # what the ego acts on at the step seen last
 
 
-def _see_step(
-    branch: _Branch,
-    episode: Episode,
-    watches: Sequence[Watch],
-    known: Mapping[int, dict[int, float]],
-    todo: list[_Branch],
-    out: list[Drive | None],
-) -> bool:
-    """Score and measure ``branch``'s step, and split off its members warned otherwise (onto ``todo``).
+@dataclass
+class _Steps:
+    """What every branch of one :func:`branched_drives` call shares: its arguments, its queue and its results."""
 
-    Returns whether the drive ends at this step (its members' drives then written to ``out``).
-    """
-    t = branch.progress.t
-    view = branch.live.observe(t, known.get(t) if branch.unwarned else None)
-    seen = {i: watches[i].see(view, t) for i in branch.members}
-    if _measure(branch.env, episode, branch.progress):
+    episode: Episode
+    watches: Sequence[Watch]
+    of: Sequence[int]
+    known: Sequence[Mapping[int, dict[int, float]]]
+    todo: list[_Branch]
+    out: list[Drive | None]
+
+    def see(self, branch: _Branch) -> bool:
+        """Score and measure ``branch``'s step, and split off its members warned otherwise (onto ``todo``).
+
+        Returns whether the drive ends at this step (its members' drives then written to ``out``).
+        """
+        t = branch.progress.t
+        views = {
+            k: live.observe(t, self.known[k].get(t) if branch.unwarned else None) for k, live in branch.live.items()
+        }
+        seen = {i: self.watches[i].see(views[self.of[i]], t) for i in branch.members}
+        if _measure(branch.env, self.episode, branch.progress):
+            for i in branch.members:
+                self.out[i] = _result(branch.env, self.episode, self.watches[i], branch.progress)
+            return True
+        alike: dict[object, list[int]] = {}
         for i in branch.members:
-            out[i] = _result(branch.env, episode, watches[i], branch.progress)
-        return True
-    alike: dict[object, list[int]] = {}
-    for i in branch.members:
-        warned, scores = seen[i]
-        alike.setdefault((warned, tuple(sorted(scores.items()))) if warned else None, []).append(i)
-    (key, members), *others = alike.items()
-    detector = branch.live.detector  # one model for every copy: its scorer's state is copied, not its weights
-    for other, group in others:
-        env, ego, live = copy.deepcopy((branch.env, branch.ego, branch.live), {id(detector): detector})
-        unwarned = branch.unwarned and other is None
-        todo.append(_Branch(env, ego, live, group, replace(branch.progress), unwarned, seen[group[0]]))
-    branch.members, branch.unwarned, branch.warned = members, branch.unwarned and key is None, seen[members[0]]
-    return False
+            warned, scores = seen[i]
+            alike.setdefault((warned, tuple(sorted(scores.items()))) if warned else None, []).append(i)
+        (key, members), *others = alike.items()
+        for other, group in others:
+            live = {k: branch.live[k] for k in sorted({self.of[i] for i in group})}
+            models = {id(s.detector): s.detector for s in live.values()}  # one model for every copy, not its weights
+            env, ego, live = copy.deepcopy((branch.env, branch.ego, live), models)
+            unwarned = branch.unwarned and other is None
+            self.todo.append(_Branch(env, ego, live, group, replace(branch.progress), unwarned, seen[group[0]]))
+        branch.live = {k: branch.live[k] for k in sorted({self.of[i] for i in members})}
+        branch.members, branch.unwarned, branch.warned = members, branch.unwarned and key is None, seen[members[0]]
+        return False
 
 
 def _drive_on(
@@ -323,11 +336,10 @@ def _scores(detector: Detector, preset: Preset, drv: Drive) -> pd.DataFrame:
 
 @dataclass(frozen=True)
 class AlarmDrives:
-    """An episode's alarm-warned drives: one detector's rules, each with its delay, and the unwarned drive's scores."""
+    """An episode's alarm-warned drives: per drive its detector, rule and delay; per detector the scores known."""
 
-    which: int  # the detector's index in the setup
-    rules: tuple[tuple[AlarmRule, int], ...]  # per drive: the rule and its warnings' delay [steps]
-    known: Mapping[int, dict[int, float]]  # step -> per-vehicle scores of the episode's unwarned drive
+    drives: tuple[tuple[int, AlarmRule, int], ...]  # per drive: the detector's index in the setup, rule, delay [steps]
+    known: Mapping[int, Mapping[int, dict[int, float]]]  # detector index -> step -> scores of the unwarned drive
 
 
 def _drives(
@@ -355,8 +367,11 @@ def _drives(
             out.append(drive(env, ego, ep, Oracle()))
         else:
             job = alarms[i]
-            live = live_scorer(setup.detectors[job.which], setup.preset.block)
-            out.append(branched_drives(env, ego, ep, live, [Watch(rule, d) for rule, d in job.rules], job.known))
+            which = sorted(job.known)
+            scorers = [live_scorer(setup.detectors[w], setup.preset.block) for w in which]
+            watches = [Watch(rule, delay) for _, rule, delay in job.drives]
+            of = [which.index(w) for w, _, _ in job.drives]
+            out.append(branched_drives(env, ego, ep, scorers, watches, of, [job.known[w] for w in which]))
     env.close()
     if mode != "unwarned":
         return out
