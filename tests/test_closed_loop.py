@@ -29,7 +29,7 @@ from saber_sim.online.closed_loop.drive import Setup, branched_drives, drive, re
 from saber_sim.online.closed_loop.episodes import plan
 from saber_sim.online.closed_loop.measures import scores_by_step, warned_at_all
 from saber_sim.online.closed_loop.report import OUTPUTS, closed_loop_markdown, comparison_markdown
-from saber_sim.online.closed_loop.warnings import WARNINGS, Alarms, Oracle, Unwarned, Watch, live_scorer, oracle_warning
+from saber_sim.online.closed_loop.warnings import WARNINGS, Oracle, Unwarned, Watch, live_scorer, oracle_warning
 from saber_sim.scoring import score_table
 
 pytestmark = pytest.mark.filterwarnings("ignore::UserWarning")
@@ -280,6 +280,14 @@ def test_oracle_is_warned_about_the_acting_vehicle_from_onset_on():
     assert all(w == {0} for t, w in seen if t >= first) and not any(w for t, w in seen if t < first)
 
 
+def alarm_drive(env, ego, episode, detector, rule, block, delay=0):
+    """One episode warned by ``detector``'s alarms under ``rule``, ``delay`` steps late, scored live at every step;
+    and the watch that warned it."""
+    watch = Watch(rule, delay)
+    (drv,) = branched_drives(env, ego, episode, [live_scorer(detector, block)], [watch], [0], [{}])
+    return drv, watch
+
+
 def test_the_recorded_drive_scored_offline_equals_the_live_scores_of_the_same_drive():
     """Same episode, an ego that ignores warnings: the recorded drive's causal scores equal the live scorer's."""
     setup = Setup(get_preset("maad"), (CVM(),), background_vehicles=2)
@@ -288,8 +296,7 @@ def test_the_recorded_drive_scored_offline_equals_the_live_scores_of_the_same_dr
     offline = drive(env, PassiveEgo(), ep, Unwarned(), recorder_of(setup))
     _, vehicles = score_table(setup.detectors[0], offline.table, setup.preset.dt, causal=True)
     never = AlarmRule(0.0, 1e12, 1.0, {})
-    live = Alarms(setup.detectors[0], never, setup.preset.block)
-    again = drive(env, PassiveEgo(), ep, live)
+    again, live = alarm_drive(env, PassiveEgo(), ep, setup.detectors[0], never, setup.preset.block)
     assert offline.ego_id in set(offline.table["vehicle_id"])  # the ego is recorded: the others see it
     vehicles = vehicles[vehicles["vehicle_id"] != offline.ego_id]  # but it is not scored
     assert len(live.history) == offline.steps
@@ -303,8 +310,8 @@ def test_the_wrapper_scores_a_drive_as_the_live_scorer_does():
     setup = Setup(get_preset("maad"), (CVM(),), background_vehicles=2)
     ep = plan(setup.preset, ["tailgating"], 1, 0.0, 4, "anomaly")[0]
     never = AlarmRule(0.0, 1e12, 1.0, {})
-    live = Alarms(setup.detectors[0], never, setup.preset.block)
-    drv = drive(DividedHighwayEnv(config=setup.env_config(PassiveEgo())), PassiveEgo(), ep, live)
+    env = DividedHighwayEnv(config=setup.env_config(PassiveEgo()))
+    drv, live = alarm_drive(env, PassiveEgo(), ep, setup.detectors[0], never, setup.preset.block)
     wrapper = AnomalyScoreWrapper(
         DividedHighwayEnv(config=setup.env_config(PassiveEgo())), setup.detectors[0], threshold=1.0, score_ego=False
     )
@@ -561,8 +568,7 @@ def test_a_delayed_alarm_raises_the_warned_egos_delay_by_exactly_the_delay():
     env = DividedHighwayEnv(config=setup.env_config(ReactiveEgo()))
     steps = {}
     for delay in (0, 5, 10):  # 0, 1 and 2 s
-        warning = Alarms(setup.detectors[0], rule, setup.preset.block, delay)
-        drv = drive(env, ReactiveEgo(), ep, warning)
+        drv, warning = alarm_drive(env, ReactiveEgo(), ep, setup.detectors[0], rule, setup.preset.block, delay)
         steps[delay] = warning.detection_step
         assert drv.detection_delay == pytest.approx(max(0.0, steps[delay] * setup.preset.dt - drv.onset))
     assert steps[0] is not None and steps[5] == steps[0] + 5 and steps[10] == steps[0] + 10
@@ -607,7 +613,7 @@ def test_drives_simulated_as_one_while_warned_alike_equal_drives_from_the_start(
         assert warned_at_all(unwarned, 0, list(zip(rules, DELAYS))) == [True, True, True, False]
         known = scores_by_step(unwarned, 0)
         together, steps = branched([(rule, delay, 0) for rule, delay in zip(rules, DELAYS)])
-        alone = [drive(env, ego, ep, Alarms(CVM(), rule, block, delay)) for rule, delay in zip(rules, DELAYS)]
+        alone = [alarm_drive(env, ego, ep, CVM(), rule, block, delay)[0] for rule, delay in zip(rules, DELAYS)]
         assert [d.to_json() for d in together] == [d.to_json() for d in alone]
         assert together[3].to_json() == unwarned.to_json()  # never warned: the unwarned drive
         assert together[0].detection_delay is not None and together[0].to_json() != together[3].to_json()
@@ -618,7 +624,7 @@ def test_drives_simulated_as_one_while_warned_alike_equal_drives_from_the_start(
         assert again == steps
         other = AlarmRule(0.5, 2.0, 1.0, {})  # a rule of the other detector only
         (mixed, _), (own, _) = (branched([(rules[1], 0, 0), (other, 0, 1)]), branched([(other, 0, 0)]))
-        assert mixed[1].to_json() == own[0].to_json() == drive(env, ego, ep, Alarms(CVM(), other, block)).to_json()
+        assert mixed[1].to_json() == own[0].to_json() == alarm_drive(env, ego, ep, CVM(), other, block)[0].to_json()
 
 
 def test_several_detectors_in_one_run_give_each_detectors_results_alone(tiny_reports):

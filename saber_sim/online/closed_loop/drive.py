@@ -23,7 +23,7 @@ from saber_sim.features import regime
 from saber_sim.models.base import Detector
 from saber_sim.online.alarms import AlarmRule
 from saber_sim.online.closed_loop.episodes import Episode
-from saber_sim.online.closed_loop.warnings import Alarms, Oracle, Unwarned, Warned, Watch, live_scorer
+from saber_sim.online.closed_loop.warnings import Oracle, Unwarned, Warned, Watch, live_scorer
 from saber_sim.online.safety import time_to_collision
 from saber_sim.online.scorer import LiveScorer
 from saber_sim.scoring import score_table
@@ -111,7 +111,7 @@ def drive(
     env: DividedHighwayEnv,
     ego: Ego,
     episode: Episode,
-    warning: Unwarned | Oracle | Alarms,
+    warning: Unwarned | Oracle,
     recorder: Callable[[DividedHighwayEnv], Recorder] | None = None,
 ) -> Drive:
     """Drive one episode: ``ego`` acts at every policy step on what ``warning`` tells it.
@@ -224,7 +224,7 @@ def _drive_on(
     env: DividedHighwayEnv,
     ego: Ego,
     episode: Episode,
-    warning: Unwarned | Oracle | Alarms,
+    warning: Unwarned | Oracle,
     progress: _Progress,
     rec: Recorder | None = None,
 ) -> Drive:
@@ -252,9 +252,7 @@ def _measure(env: DividedHighwayEnv, episode: Episode, progress: _Progress) -> b
     return bool(env.vehicle.crashed) or _over(env, episode)
 
 
-def _result(
-    env: DividedHighwayEnv, episode: Episode, warning: Unwarned | Oracle | Alarms | Watch, progress: _Progress
-) -> Drive:
+def _result(env: DividedHighwayEnv, episode: Episode, warning: Unwarned | Oracle | Watch, progress: _Progress) -> Drive:
     """The drive that ends at step ``progress.t``."""
     steps = progress.t + 1
     out = _drive_of(env, episode, steps, progress.min_ttc, progress.speed / steps)

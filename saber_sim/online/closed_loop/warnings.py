@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from collections.abc import Mapping
-
 from envs.divided_highway import SUBJECT_VID, DividedHighwayEnv
 from policies.behaviour import NORMAL
 from saber_sim.models.base import Detector
@@ -85,39 +83,3 @@ class Watch:
 def live_scorer(detector: Detector, block: float) -> LiveScorer:
     """The live scorer of an alarm-warned drive: every vehicle recorded, all but the ego scored, no rule of its own."""
     return LiveScorer(detector, block=block, score_ego=False)
-
-
-class Alarms:
-    """A detector's alarms under one rule, scored live, optionally ``delay`` steps late (see :class:`Watch`).
-
-    ``known`` maps a step to its per-vehicle scores where the drive is known to equal a recorded
-    one (up to the first step an alarm reaches the ego: before it, every ego drives as
-    unwarned): those steps are not scored again.
-    """
-
-    def __init__(
-        self,
-        detector: Detector,
-        rule: AlarmRule,
-        block: float,
-        delay: int = 0,
-        known: Mapping[int, dict[int, float]] | None = None,
-    ) -> None:
-        self.live = live_scorer(detector, block)
-        self.watch = Watch(rule, delay)
-        self.known = known or {}
-
-    @property
-    def history(self) -> list[Warned]:
-        return self.watch.history
-
-    @property
-    def detection_step(self) -> int | None:
-        return self.watch.detection_step
-
-    def reset(self, env: DividedHighwayEnv) -> None:
-        self.live.reset(env)
-        self.watch.reset()
-
-    def update(self, env: DividedHighwayEnv, t: int) -> Warned:
-        return self.watch.see(self.live.observe(t, self.known.get(t)), t)
