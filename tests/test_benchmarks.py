@@ -242,3 +242,18 @@ def test_member_weights_divide_one_members_scale_and_refuse_what_they_cannot_wei
     cvm = bench.load_checkpoint(train_run("cvm", tiny_dataset, tmp_path / "cvm", progress=False))
     with pytest.raises(UserError, match="cvm is not an ensemble run"):
         bench.weighted(cvm, "cvm", 0.5)
+
+
+def test_the_closed_loop_cost_times_the_first_detector_alone_and_all_fresh_and_cached(
+    monkeypatch, capsys, closed_loop_sizes
+):
+    bench = _load(Path(__file__).parents[1] / "benchmarks" / "closed_loop_cost.py", monkeypatch)
+    loop = ["--model", "cvm", "cvm", "--preset", "tiny", "--behaviours", "wrong_way", "--episodes", "1"]
+    bench.main([*loop, *closed_loop_sizes, "--rates", "600", "--delays", "0", "1", "--workers", "1"])
+    printed = capsys.readouterr().out.splitlines()
+    rows = {line.split(" | ")[0].strip("| "): line.split(" | ")[1:] for line in printed if line.startswith("| ")}
+    assert {"fresh", "cached"} <= set(rows)
+    assert all(float(rows[run][i]) > 0 for run in ("fresh", "cached") for i in (0, 1))
+    assert printed[-1].startswith("Target: an added detector at most 25% of the first one's run time: ")
+    with pytest.raises(UserError, match="give at least two detectors"):
+        bench.main(["--model", "cvm", "--preset", "tiny"])
