@@ -19,14 +19,14 @@ from policies.ego import Ego
 from saber_sim.data.generator import base_config
 from saber_sim.data.presets import Preset
 from saber_sim.data.recorder import Recorder, StableIds
-from saber_sim.features import regime
+from saber_sim.features import frame_tensors, regime
 from saber_sim.models.base import Detector
 from saber_sim.online.alarms import AlarmRule
 from saber_sim.online.closed_loop.episodes import Episode
 from saber_sim.online.closed_loop.warnings import Oracle, Unwarned, Warned, Watch, live_scorer
 from saber_sim.online.safety import time_to_collision
 from saber_sim.online.scorer import LiveScorer
-from saber_sim.scoring import score_table
+from saber_sim.scoring import score_frames
 from saber_sim.util.atomic import write_parquet
 from saber_sim.util.backends import Backend, run_tasks
 from saber_sim.util.errors import UserError
@@ -317,19 +317,20 @@ def recorder_of(setup: Setup) -> Callable[[DividedHighwayEnv], Recorder]:
 
 
 def scored(setup: Setup, drv: Drive) -> Drive:
-    """``drv`` with its recorded table replaced by every detector's causal per-vehicle scores."""
-    return replace(drv, table=None, scores=tuple(_scores(det, setup.preset, drv) for det in setup.detectors))
-
-
-def _scores(detector: Detector, preset: Preset, drv: Drive) -> pd.DataFrame:
-    """``t, vehicle_id, score, label, regime`` of one drive's vehicles but the ego: causal scores, NaN before a
-    vehicle's window is full, and each step's regime (:func:`saber_sim.features.regime`)."""
+    """``drv`` with its recorded table replaced by every detector's causal per-vehicle scores (``t, vehicle_id,
+    score, label, regime`` of its vehicles but the ego: NaN before a vehicle's window is full, and each step's regime,
+    :func:`saber_sim.features.regime`); the table's features and regimes are built once for all detectors."""
     if drv.table is None:
-        return pd.DataFrame({"t": [], "vehicle_id": [], "score": [], "label": [], "regime": []})
-    _, vehicles = score_table(detector, drv.table, preset.dt, causal=True)
-    vehicles = vehicles[vehicles["vehicle_id"] != drv.ego_id]
+        empty = {"t": [], "vehicle_id": [], "score": [], "label": [], "regime": []}
+        return replace(drv, scores=tuple(pd.DataFrame(empty) for _ in setup.detectors))
+    frames = frame_tensors(drv.table, setup.preset.dt)
     steps = drv.table[["t", "vehicle_id", "label"]].assign(regime=regime(drv.table[["vx", "vy"]].to_numpy(float)))
-    return vehicles[["t", "vehicle_id", "score"]].merge(steps, on=["t", "vehicle_id"], how="left")
+    scores = []
+    for detector in setup.detectors:
+        _, vehicles = score_frames(detector, frames, causal=True)
+        vehicles = vehicles[vehicles["vehicle_id"] != drv.ego_id]
+        scores.append(vehicles[["t", "vehicle_id", "score"]].merge(steps, on=["t", "vehicle_id"], how="left"))
+    return replace(drv, table=None, scores=tuple(scores))
 
 
 @dataclass(frozen=True)
