@@ -284,7 +284,7 @@ def alarm_drive(env, ego, episode, detector, rule, block, delay=0):
     """One episode warned by ``detector``'s alarms under ``rule``, ``delay`` steps late, scored live at every step;
     and the watch that warned it."""
     watch = Watch(rule, delay)
-    (drv,) = branched_drives(env, ego, episode, [live_scorer(detector, block)], [watch], [0], [{}])
+    (drv,) = branched_drives(env, ego, episode, {0: live_scorer(detector, block)}, [watch], [0], {0: {}})
     return drv, watch
 
 
@@ -602,9 +602,9 @@ def test_drives_simulated_as_one_while_warned_alike_equal_drives_from_the_start(
         """The drives of ``(rule, delay, detector)`` s (two CVM objects), and the simulated steps they took."""
         advanced[0] = 0
         watches = [Watch(rule, delay) for rule, delay, _ in watched]
-        scorers = [live_scorer(CVM(), setup.preset.block) for _ in range(2)]
+        scorers = {k: live_scorer(CVM(), setup.preset.block) for k in (0, 1)}
         of = [k for _, _, k in watched]
-        drives = branched_drives(env, ego, ep, scorers, watches, of, [known, known])
+        drives = branched_drives(env, ego, ep, scorers, watches, of, {0: known, 1: known})
         return drives, advanced[0]
 
     block = setup.preset.block

@@ -130,15 +130,15 @@ def branched_drives(
     env: DividedHighwayEnv,
     ego: Ego,
     episode: Episode,
-    scorers: Sequence[LiveScorer],
+    scorers: Mapping[int, LiveScorer],
     watches: Sequence[Watch],
     of: Sequence[int],
-    known: Sequence[Mapping[int, dict[int, float]]],
+    known: Mapping[int, Mapping[int, dict[int, float]]],
 ) -> list[Drive]:
     """:func:`drive` of ``episode`` warned by each of ``watches``, in few simulations.
 
-    ``watches[i]`` applies its rule to the scores of ``scorers[of[i]]`` (detectors' live
-    scorers), whose per-vehicle scores of the unwarned drive are ``known[of[i]]`` by step. Drives
+    ``watches[i]`` applies its rule to the scores of ``scorers[of[i]]`` (detectors' live scorers,
+    by detector index), whose per-vehicle scores of the unwarned drive are ``known[of[i]]`` by step. Drives
     whose ego has been warned alike at every step so far (about the same vehicles with the same
     scores, or about nothing, where :class:`~policies.ego.Ego` acts as unwarned whatever the
     scores) are in the same state: they are simulated as one and each detector scores the step
@@ -147,12 +147,12 @@ def branched_drives(
     """
     env.reset(seed=episode.env_seed, options={"config": episode.env_config()})
     ego.reset(env)
-    for live in scorers:
+    for live in scorers.values():
         live.reset(env)
     for watch in watches:
         watch.reset()
     out: list[Drive | None] = [None] * len(watches)
-    todo = [_Branch(env, ego, dict(enumerate(scorers)), list(range(len(watches))), _Progress())]
+    todo = [_Branch(env, ego, dict(scorers), list(range(len(watches))), _Progress())]
     steps = _Steps(episode, watches, of, known, todo, out)
     while todo:
         branch = todo.pop()
@@ -172,7 +172,7 @@ class _Branch:
 
     env: DividedHighwayEnv
     ego: Ego
-    live: dict[int, LiveScorer]  # the scorers its members watch, by index
+    live: dict[int, LiveScorer]  # the scorers its members watch, by detector index
     members: list[int]
     progress: _Progress
     unwarned: bool = True  # still the unwarned drive: its known scores hold
@@ -186,7 +186,7 @@ class _Steps:
     episode: Episode
     watches: Sequence[Watch]
     of: Sequence[int]
-    known: Sequence[Mapping[int, dict[int, float]]]
+    known: Mapping[int, Mapping[int, dict[int, float]]]
     todo: list[_Branch]
     out: list[Drive | None]
 
@@ -366,11 +366,9 @@ def _drives(
             out.append(drive(env, ego, ep, Oracle()))
         else:
             job = alarms[i]
-            which = sorted(job.known)
-            scorers = [live_scorer(setup.detectors[w], setup.preset.block) for w in which]
+            scorers = {w: live_scorer(setup.detectors[w], setup.preset.block) for w in job.known}
             watches = [Watch(rule, delay) for _, rule, delay in job.drives]
-            of = [which.index(w) for w, _, _ in job.drives]
-            out.append(branched_drives(env, ego, ep, scorers, watches, of, [job.known[w] for w in which]))
+            out.append(branched_drives(env, ego, ep, scorers, watches, [w for w, _, _ in job.drives], job.known))
     env.close()
     if mode != "unwarned":
         return out
