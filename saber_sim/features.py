@@ -15,7 +15,7 @@ its rolling buffer, a small table of the same schema, through the same two funct
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -197,6 +197,23 @@ def _full_presence(present: np.ndarray, starts: np.ndarray, T: int) -> np.ndarra
     """(W, N) whether each vehicle slot is present in all T steps of each window."""
     csum = np.concatenate([np.zeros((1, present.shape[1]), np.int64), np.cumsum(present, axis=0)])
     return (csum[starts + T] - csum[starts]) == T
+
+
+def shared_window_runs(frames: FrameTensors, starts: np.ndarray, T: int, most: int) -> Iterator[np.ndarray]:
+    """``starts`` cut into runs of consecutive starts whose windows hold the same vehicles, of at most ``most``.
+
+    The windows of a run together span ``len(run) + T - 1`` frames, and a vehicle is present in every
+    one of those frames exactly when every window of the run holds it: ``gather(frames, run[:1], len(run) +
+    T - 1)`` holds each frame of the run as each of its windows holds it.
+    """
+    starts = np.asarray(starts, np.int64)
+    if not len(starts):
+        return
+    held = _full_presence(frames.present, starts, T)
+    cuts = np.flatnonzero((np.diff(starts) != 1) | (held[1:] != held[:-1]).any(axis=1)) + 1
+    for run in np.split(starts, cuts):
+        for i in range(0, len(run), most):
+            yield run[i : i + most]
 
 
 def gather(frames: FrameTensors, starts: np.ndarray, T: int = WINDOW, d: float = NEIGHBOUR_RADIUS) -> WindowBatch:

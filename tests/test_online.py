@@ -16,6 +16,7 @@ from policies.behaviour import get_behaviour
 from saber_sim.data.recorder import Recorder, StableIds
 from saber_sim.features import WINDOW, FrameTensors, gather
 from saber_sim.models import detector_class
+from saber_sim.models.base import Detector
 from saber_sim.models.cvm import CVM
 from saber_sim.models.saber import SaberVAE
 from saber_sim.online import INFO_KEYS, AnomalyScoreWrapper
@@ -168,12 +169,10 @@ def test_online_scores_equal_causal_offline_scores(name, env_id, config, sensor_
             assert info["anomaly_score"] == pytest.approx(expected, rel=1e-5, abs=1e-5)
 
 
-@pytest.mark.parametrize("name", ["saber-vae", "att-lstm-vae", "vv-rae", "rae-pred"])
-def test_step_scorer_equals_window_errors_through_churn(name):
-    """The incremental scorer against whole-window errors while vehicles join, leave and return."""
-    det = detector_class(name)()
+def _churning_frames(episodes: int = 1) -> FrameTensors:
+    """Synthetic frames of 40 steps per episode while vehicles join, leave and return."""
     rng = np.random.default_rng(0)
-    F, N = 40, 5
+    F, N = 40 * episodes, 5
     C = np.cumsum(rng.normal([5.0, 0.0], [0.3, 0.2], (F, N, 2)), axis=0)
     C[..., 0] += np.arange(N) * 12.0
     present = np.ones((F, N), bool)
@@ -182,17 +181,25 @@ def test_step_scorer_equals_window_errors_through_churn(name):
     present[28:31, 4] = False  # leaves and returns
     X = np.concatenate([C[:1] * 0, np.diff(C, axis=0)]).astype(np.float32)
     L, L_mask = rng.normal(0, 4, (F, N, 3, 2)).astype(np.float32), rng.random((F, N, 3)) > 0.3
-    frames = FrameTensors(
+    return FrameTensors(
         X,
         C,
         L,
         L_mask,
         present,
         np.zeros((F, N), np.int8),
-        np.zeros(F, np.int64),
-        np.arange(F),
+        np.arange(F) // 40,
+        np.arange(F) % 40,
         np.tile(np.arange(N), (F, 1)),
     )
+
+
+@pytest.mark.parametrize("name", ["saber-vae", "att-lstm-vae", "vv-rae", "rae-pred"])
+def test_step_scorer_equals_window_errors_through_churn(name):
+    """The incremental scorer against whole-window errors while vehicles join, leave and return."""
+    det = detector_class(name)()
+    frames = _churning_frames()
+    present, F = frames.present, len(frames)
     scorer = det.step_scorer()
     for t in [*range(WINDOW - 1, 35), *range(36, F)]:  # a skipped step must not reuse the cache
         full = present[t - WINDOW + 1 : t + 1].all(axis=0)
@@ -201,6 +208,20 @@ def test_step_scorer_equals_window_errors_through_churn(name):
         batch = gather(sub, np.array([t - WINDOW + 1]))
         # tight: an untrained net is insensitive, a stale cache moves errors by only ~1e-5 m
         np.testing.assert_allclose(scorer(batch, ids, t), det.window_errors(batch)[0, -1], rtol=0, atol=3e-6)
+
+
+@pytest.mark.parametrize("name", ["saber-vae", "att-lstm-vae", "vv-rae", "rae-pred"])
+def test_causal_scores_equal_window_by_window_through_churn(name):
+    """Steps embedded once for all the windows that hold the same vehicles: the scores of each window alone,
+    over an episode boundary, with windows of at most 7 starts sharing a run."""
+    det = detector_class(name)()
+    det.eval_batch_size = 7
+    frames = _churning_frames(episodes=2)
+    shared = det.causal_vehicle_scores(frames)
+    alone = Detector.causal_vehicle_scores(det, frames)
+    np.testing.assert_array_equal(np.isnan(shared), np.isnan(alone))
+    assert np.isfinite(alone).sum() > 100
+    np.testing.assert_allclose(shared, alone, rtol=0, atol=1e-6)
 
 
 # -- traffic churn ------------------------------------------------------------------------

@@ -37,7 +37,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from saber_sim.features import FrameTensors, WindowBatch
+from saber_sim.features import FrameTensors, WindowBatch, gather, shared_window_runs, window_starts
 from saber_sim.models.torch_base import TorchDetector
 from saber_sim.models.train_config import ModelConfig
 from saber_sim.models.windows import WindowTensors, l2, masked_mean, to_tensors
@@ -306,6 +306,13 @@ class SaberNet(nn.Module):
         mu, sigma = self.latents(self.recur(self.embed(x)))
         return mu, sigma, self.lane_features(x)
 
+    def predict_last(self, e: Tensor, p_lv: Tensor | None) -> Tensor:
+        """The mean prediction ``(B, N, 2)`` [scaled] of the step after ``e``, GRU inputs ``(B, N, S, E)``, from
+        ``p_LV`` ``(B, N, 1, D)`` of its last step (None without lane attention): the score's part of
+        :meth:`forward` for a window's last step. Not for the LSTM propagation, which runs over every step."""
+        mu_next, _ = self.propagate(self.f_mu(self.recur(e)[:, :, -1:]), None, p_lv)
+        return self.f_dec(mu_next[:, :, -1])
+
     def forward(self, x: WindowTensors, sample: bool = False) -> SaberOutput:
         """``sample``: decode reparameterised samples instead of the means."""
         mu, sigma, p_lv = self.encode(x)
@@ -427,6 +434,31 @@ class SaberDetector(TorchDetector):
         err = F.pad(err, (1, 0), value=math.nan)  # step 0 has no prediction
         return err.transpose(1, 2)
 
+    def causal_vehicle_scores(self, frames: FrameTensors) -> np.ndarray:
+        """The online per-vehicle score ``(F, N)`` (:meth:`Detector.causal_vehicle_scores`), each step embedded once.
+
+        A step's embedding depends on its own inputs and on which vehicles the window holds, so the
+        windows of a run of consecutive starts that hold the same vehicles share it, and only the
+        last step of each window is propagated and decoded (as :class:`SaberStepScorer` does): equal to
+        the window-by-window score to float tolerance. Models scored by sampling or propagated by an
+        LSTM are scored window by window.
+        """
+        cfg, T = self.config, self.window
+        if cfg.score_samples or cfg.propagation == "lstm":
+            return super().causal_vehicle_scores(frames)
+        out = np.full((len(frames), frames.n_slots), np.nan)
+        module: SaberNet = self.module
+        with self.scoring():
+            for run in shared_window_runs(frames, window_starts(frames, T), T, self.eval_batch_size):
+                span = gather(frames, run[:1], len(run) + T - 1, self.radius)
+                x = to_tensors(span, self.device)
+                windows = module.embed(x, slice(0, -1))[0].unfold(1, T - 1, 1).permute(1, 0, 3, 2)  # (K, N, T-1, E)
+                p_lv = module.lane_features(x, slice(T - 2, -1))  # (1, N, K, D): each window's step T-2
+                pred = module.predict_last(windows, None if p_lv is None else p_lv[0].transpose(0, 1)[:, :, None])
+                err = l2(pred * cfg.x_scale, x.X[0, T - 1 :]).to("cpu", torch.float64).numpy()  # (K, N) [m]
+                out[run + T - 1] = np.where(span.vehicle_mask, err, np.nan)
+        return out
+
     def window_latents(self, batch: WindowBatch) -> np.ndarray:
         """Propagated latent mean of each vehicle at each window's last step, ``(B, N, j)`` (the paper's Fig. 5a)."""
         self.module.eval()
@@ -476,15 +508,13 @@ class SaberStepScorer:
             else:
                 e = module.embed(x, slice(0, T - 1))
             self._vehicles, self._t, self._embedded = vehicles, t, e
-            h = module.recur(e)
             if det.config.propagation == "lstm":  # recurrent: propagates the whole sequence
-                mu, sigma = module.latents(h)
-                p_lv = module.lane_features(x, slice(0, T - 1))
+                mu, sigma = module.latents(module.recur(e))
+                mu_next, _ = module.propagate(mu, sigma, module.lane_features(x, slice(0, T - 1)))
+                pred = module.f_dec(mu_next[:, :, -1])
             else:  # one step, and the mean's step does not involve sigma
-                mu, sigma = module.f_mu(h[:, :, -1:]), None
-                p_lv = module.lane_features(x, slice(T - 2, T - 1))
-            mu_next, _ = module.propagate(mu, sigma, p_lv)
-            pred = module.f_dec(mu_next[:, :, -1]) * det.config.x_scale  # (1, N, 2) [m]
+                pred = module.predict_last(e, module.lane_features(x, slice(T - 2, T - 1)))
+            pred = pred * det.config.x_scale  # (1, N, 2) [m]
             err = l2(pred, x.X[:, -1])[0].to("cpu", torch.float64).numpy()
         return np.where(batch.vehicle_mask[0], err, np.nan)
 

@@ -48,10 +48,11 @@ run started from, and the checkpoint's config what it set.
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import math
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass
 from typing import Any, ClassVar
 
@@ -354,15 +355,21 @@ class TorchDetector(Detector):
     # -- scoring ------------------------------------------------------------------------
     def window_errors(self, batch: WindowBatch) -> np.ndarray:
         """Per-step errors ``(B, T, N)`` from :meth:`errors`, NaN for vehicles not in the window."""
+        with self.scoring():
+            e = self.errors(self.module, to_tensors(batch, self.device))
+        e = e.detach().to("cpu", torch.float64).numpy()
+        return np.where(batch.vehicle_mask[:, None, :], e, np.nan)
+
+    @contextlib.contextmanager
+    def scoring(self) -> Iterator[None]:
+        """The module in eval mode, without gradients, with the run's denormal and thread settings."""
         self.module.eval()
         with (
             torch.no_grad(),
             flushed_denormals(self.train_config.flush_denormal),
             torch_threads(self.train_config.num_threads),
         ):
-            e = self.errors(self.module, to_tensors(batch, self.device))
-        e = e.detach().to("cpu", torch.float64).numpy()
-        return np.where(batch.vehicle_mask[:, None, :], e, np.nan)
+            yield
 
     # -- persistence --------------------------------------------------------------------
     def state(self) -> dict[str, Any]:
