@@ -211,14 +211,15 @@ def test_step_scorer_equals_window_errors_through_churn(name):
 
 
 @pytest.mark.parametrize("name", ["saber-vae", "att-lstm-vae", "vv-rae", "rae-pred"])
-def test_causal_scores_equal_window_by_window_through_churn(name):
+@pytest.mark.parametrize("score", ["causal_vehicle_scores", "score_vehicles"])
+def test_scores_equal_window_by_window_through_churn(name, score):
     """Steps embedded once for all the windows that hold the same vehicles: the scores of each window alone,
     over an episode boundary, with windows of at most 7 starts sharing a run."""
     det = detector_class(name)()
     det.eval_batch_size = 7
     frames = _churning_frames(episodes=2)
-    shared = det.causal_vehicle_scores(frames)
-    alone = Detector.causal_vehicle_scores(det, frames)
+    shared = getattr(det, score)(frames)
+    alone = getattr(Detector, score)(det, frames)
     np.testing.assert_array_equal(np.isnan(shared), np.isnan(alone))
     assert np.isfinite(alone).sum() > 100
     np.testing.assert_allclose(shared, alone, rtol=0, atol=1e-6)

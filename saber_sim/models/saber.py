@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import math
 import warnings
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -37,7 +38,14 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from saber_sim.features import FrameTensors, WindowBatch, gather, shared_window_runs, window_starts
+from saber_sim.features import (
+    FrameTensors,
+    WindowBatch,
+    gather,
+    scatter_window_scores,
+    shared_window_runs,
+    window_starts,
+)
 from saber_sim.models.torch_base import TorchDetector
 from saber_sim.models.train_config import ModelConfig
 from saber_sim.models.windows import WindowTensors, l2, masked_mean, to_tensors
@@ -323,6 +331,11 @@ class SaberNet(nn.Module):
         return SaberOutput(mu, sigma, mu_next, sigma_next, self.f_dec(z), self.f_dec(z_next))
 
 
+def _windows(steps: Tensor, T: int) -> Tensor:
+    """The windows of ``T`` consecutive steps of one span ``(1, N, S, D)``: ``(S - T + 1, N, T, D)``."""
+    return steps[0].unfold(1, T, 1).permute(1, 0, 3, 2)
+
+
 def _head(t: Tensor | None) -> Tensor | None:
     """All steps but the last (the last has no successor in the window)."""
     return None if t is None else t[:, :, :-1]
@@ -434,14 +447,40 @@ class SaberDetector(TorchDetector):
         err = F.pad(err, (1, 0), value=math.nan)  # step 0 has no prediction
         return err.transpose(1, 2)
 
+    def score_vehicles(self, frames: FrameTensors) -> np.ndarray:
+        """The offline per-vehicle score ``(F, N)`` (:meth:`Detector.score_vehicles`), each step embedded once.
+
+        A step's embedding and lane features depend on its own inputs and on which vehicles the window
+        holds, so the windows of a run of consecutive starts that hold the same vehicles share them
+        (:func:`~saber_sim.features.shared_window_runs`): equal to the window-by-window score to float
+        tolerance. Models scored by sampling are scored window by window.
+        """
+        cfg, T = self.config, self.window
+        if cfg.score_samples:
+            return super().score_vehicles(frames)
+        starts = window_starts(frames, T)
+        errors = np.full((len(starts), T, frames.n_slots), np.nan)
+        module: SaberNet = self.module
+        with self.scoring():
+            for run, span, x in self._runs(frames, starts):
+                mu, sigma = module.latents(module.recur(_windows(module.embed(x), T)))
+                p_lv = module.lane_features(x)
+                mu_next, _ = module.propagate(
+                    _head(mu), _head(sigma), _head(None if p_lv is None else _windows(p_lv, T))
+                )
+                target = _windows(x.X.transpose(1, 2), T)[:, :, 1:]  # (K, N, T-1, 2) [m]
+                err = F.pad(l2(module.f_dec(mu_next) * cfg.x_scale, target), (1, 0), value=math.nan)
+                err = err.transpose(1, 2).to("cpu", torch.float64).numpy()  # (K, T, N)
+                errors[np.searchsorted(starts, run)] = np.where(span.vehicle_mask[:, None], err, np.nan)
+        return scatter_window_scores(frames, starts, errors)
+
     def causal_vehicle_scores(self, frames: FrameTensors) -> np.ndarray:
         """The online per-vehicle score ``(F, N)`` (:meth:`Detector.causal_vehicle_scores`), each step embedded once.
 
-        A step's embedding depends on its own inputs and on which vehicles the window holds, so the
-        windows of a run of consecutive starts that hold the same vehicles share it, and only the
-        last step of each window is propagated and decoded (as :class:`SaberStepScorer` does): equal to
-        the window-by-window score to float tolerance. Models scored by sampling or propagated by an
-        LSTM are scored window by window.
+        As in :meth:`score_vehicles` the windows of a run share each step's embedding, and only the
+        last step of each window is propagated and decoded (as :class:`SaberStepScorer` does): equal
+        to the window-by-window score to float tolerance. Models scored by sampling or propagated by
+        an LSTM are scored window by window.
         """
         cfg, T = self.config, self.window
         if cfg.score_samples or cfg.propagation == "lstm":
@@ -449,15 +488,25 @@ class SaberDetector(TorchDetector):
         out = np.full((len(frames), frames.n_slots), np.nan)
         module: SaberNet = self.module
         with self.scoring():
-            for run in shared_window_runs(frames, window_starts(frames, T), T, self.eval_batch_size):
-                span = gather(frames, run[:1], len(run) + T - 1, self.radius)
-                x = to_tensors(span, self.device)
-                windows = module.embed(x, slice(0, -1))[0].unfold(1, T - 1, 1).permute(1, 0, 3, 2)  # (K, N, T-1, E)
+            for run, span, x in self._runs(frames, window_starts(frames, T)):
                 p_lv = module.lane_features(x, slice(T - 2, -1))  # (1, N, K, D): each window's step T-2
-                pred = module.predict_last(windows, None if p_lv is None else p_lv[0].transpose(0, 1)[:, :, None])
+                pred = module.predict_last(
+                    _windows(module.embed(x, slice(0, -1)), T - 1),
+                    None if p_lv is None else p_lv[0].transpose(0, 1)[:, :, None],
+                )
                 err = l2(pred * cfg.x_scale, x.X[0, T - 1 :]).to("cpu", torch.float64).numpy()  # (K, N) [m]
                 out[run + T - 1] = np.where(span.vehicle_mask, err, np.nan)
         return out
+
+    def _runs(
+        self, frames: FrameTensors, starts: np.ndarray
+    ) -> Iterator[tuple[np.ndarray, WindowBatch, WindowTensors]]:
+        """Per run of :func:`~saber_sim.features.shared_window_runs`: its starts, and the frames it spans as one
+        window, as a batch and as tensors."""
+        T = self.window
+        for run in shared_window_runs(frames, starts, T, self.eval_batch_size):
+            span = gather(frames, run[:1], len(run) + T - 1, self.radius)
+            yield run, span, to_tensors(span, self.device)
 
     def window_latents(self, batch: WindowBatch) -> np.ndarray:
         """Propagated latent mean of each vehicle at each window's last step, ``(B, N, j)`` (the paper's Fig. 5a)."""
