@@ -257,3 +257,18 @@ def test_the_closed_loop_cost_times_the_first_detector_alone_and_all_fresh_and_c
     assert printed[-1].startswith("Target: an added detector at most 25% of the first one's run time: ")
     with pytest.raises(UserError, match="give at least two detectors"):
         bench.main(["--model", "cvm", "--preset", "tiny"])
+
+
+def test_the_shared_scoring_benchmark_times_both_ways_and_finds_them_equal(tiny_dataset, tmp_path, monkeypatch, capsys):
+    from saber_sim.cli import main as cli
+
+    run = tmp_path / "run"
+    assert cli(["train", "--model", "saber-ae", "--data", str(tiny_dataset), "--out", str(run), "--epochs", "1"]) == 0
+    capsys.readouterr()
+    bench = _load(Path(__file__).parents[1] / "benchmarks" / "shared_scoring.py", monkeypatch)
+    bench.main(["--data", str(tiny_dataset), "--runs", str(run), "--repeats", "1"])
+    rows = [line.split(" | ") for line in capsys.readouterr().out.splitlines() if line.startswith(f"| {run} ")]
+    assert [r[1] for r in rows] == ["score_vehicles", "causal_vehicle_scores"]
+    for row in rows:
+        assert float(row[2]) > 0 and float(row[3]) > 0
+        assert float(row[5].strip(" |")) < 1e-6  # the same scores both ways

@@ -18,6 +18,7 @@ from saber_sim.features import WINDOW, FrameTensors, gather
 from saber_sim.models import detector_class
 from saber_sim.models.base import Detector
 from saber_sim.models.cvm import CVM
+from saber_sim.models.ensemble import Ensemble
 from saber_sim.models.saber import SaberVAE
 from saber_sim.online import INFO_KEYS, AnomalyScoreWrapper
 from saber_sim.scoring import score_table
@@ -210,14 +211,19 @@ def test_step_scorer_equals_window_errors_through_churn(name):
         np.testing.assert_allclose(scorer(batch, ids, t), det.window_errors(batch)[0, -1], rtol=0, atol=3e-6)
 
 
-@pytest.mark.parametrize("name", ["saber-vae", "att-lstm-vae", "vv-rae", "rae-pred"])
+@pytest.mark.parametrize("name", ["saber-vae", "att-lstm-vae", "vv-rae", "rae-pred", "saber-vae+cvm"])
 @pytest.mark.parametrize("score", ["causal_vehicle_scores", "score_vehicles"])
 def test_scores_equal_window_by_window_through_churn(name, score):
-    """Steps embedded once for all the windows that hold the same vehicles: the scores of each window alone,
-    over an episode boundary, with windows of at most 7 starts sharing a run."""
-    det = detector_class(name)()
-    det.eval_batch_size = 7
+    """Steps embedded once for all the windows that hold the same vehicles (an ensemble: each member's own
+    scores, combined): the scores of each window alone, over an episode boundary, with windows of at most 7
+    starts sharing a run."""
     frames = _churning_frames(episodes=2)
+    members = [detector_class(m)() for m in name.split("+")]
+    for member in members:
+        member.eval_batch_size = 7
+    det = Ensemble(members) if len(members) > 1 else members[0]
+    if len(members) > 1:
+        det.set_scales(frames)
     shared = getattr(det, score)(frames)
     alone = getattr(Detector, score)(det, frames)
     np.testing.assert_array_equal(np.isnan(shared), np.isnan(alone))

@@ -98,14 +98,19 @@ class Detector(ABC):
             s = starts[i : i + self.eval_batch_size]
             yield s, gather(frames, s, self.window, self.radius)
 
-    def score_vehicles(self, frames: FrameTensors) -> np.ndarray:
-        """Offline per-vehicle score ``(F, N)``: mean error over all windows containing the step."""
-        starts = window_starts(frames, self.window)
+    def starts_errors(self, frames: FrameTensors, starts: np.ndarray) -> np.ndarray:
+        """Per-step errors ``(W, T, N)`` of the windows of ``frames`` starting at ``starts`` (ascending):
+        :meth:`window_errors` batch by batch."""
         errors = np.full((len(starts), self.window, frames.n_slots), np.nan)
         for i, (s, batch) in enumerate(self._batches(frames, starts)):
             j = i * self.eval_batch_size
             errors[j : j + len(s)] = self.window_errors(batch)
-        return scatter_window_scores(frames, starts, errors)
+        return errors
+
+    def score_vehicles(self, frames: FrameTensors) -> np.ndarray:
+        """Offline per-vehicle score ``(F, N)``: mean error over all windows containing the step."""
+        starts = window_starts(frames, self.window)
+        return scatter_window_scores(frames, starts, self.starts_errors(frames, starts))
 
     def decision_function(self, frames: FrameTensors) -> np.ndarray:
         """Frame score ``AS_t`` ``(F,)``: max over vehicles of :meth:`score_vehicles`."""

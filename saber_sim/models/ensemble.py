@@ -64,6 +64,13 @@ class Ensemble(Detector):
     def window_errors(self, batch: WindowBatch) -> np.ndarray:
         return self._combine([m.window_errors(batch) for m in self.members])
 
+    def starts_errors(self, frames: FrameTensors, starts: np.ndarray) -> np.ndarray:
+        return self._combine([m.starts_errors(frames, starts) for m in self.members])
+
+    def causal_vehicle_scores(self, frames: FrameTensors) -> np.ndarray:
+        """Every member's own causal scores (the members share the window), combined as :meth:`window_errors` is."""
+        return self._combine([m.causal_vehicle_scores(frames) for m in self.members])
+
     def step_scorer(self) -> StepScorer:
         """Every member's own step scorer, combined as :meth:`window_errors` is."""
         scorers = [window_scorer(m) for m in self.members]

@@ -42,7 +42,6 @@ from saber_sim.features import (
     FrameTensors,
     WindowBatch,
     gather,
-    scatter_window_scores,
     shared_window_runs,
     window_starts,
 )
@@ -447,18 +446,17 @@ class SaberDetector(TorchDetector):
         err = F.pad(err, (1, 0), value=math.nan)  # step 0 has no prediction
         return err.transpose(1, 2)
 
-    def score_vehicles(self, frames: FrameTensors) -> np.ndarray:
-        """The offline per-vehicle score ``(F, N)`` (:meth:`Detector.score_vehicles`), each step embedded once.
+    def starts_errors(self, frames: FrameTensors, starts: np.ndarray) -> np.ndarray:
+        """:meth:`Detector.starts_errors`, each step embedded once.
 
         A step's embedding and lane features depend on its own inputs and on which vehicles the window
         holds, so the windows of a run of consecutive starts that hold the same vehicles share them
-        (:func:`~saber_sim.features.shared_window_runs`): equal to the window-by-window score to float
+        (:func:`~saber_sim.features.shared_window_runs`): equal to the window-by-window errors to float
         tolerance. Models scored by sampling are scored window by window.
         """
         cfg, T = self.config, self.window
         if cfg.score_samples:
-            return super().score_vehicles(frames)
-        starts = window_starts(frames, T)
+            return super().starts_errors(frames, starts)
         errors = np.full((len(starts), T, frames.n_slots), np.nan)
         module: SaberNet = self.module
         with self.scoring():
@@ -472,12 +470,12 @@ class SaberDetector(TorchDetector):
                 err = F.pad(l2(module.f_dec(mu_next) * cfg.x_scale, target), (1, 0), value=math.nan)
                 err = err.transpose(1, 2).to("cpu", torch.float64).numpy()  # (K, T, N)
                 errors[np.searchsorted(starts, run)] = np.where(span.vehicle_mask[:, None], err, np.nan)
-        return scatter_window_scores(frames, starts, errors)
+        return errors
 
     def causal_vehicle_scores(self, frames: FrameTensors) -> np.ndarray:
         """The online per-vehicle score ``(F, N)`` (:meth:`Detector.causal_vehicle_scores`), each step embedded once.
 
-        As in :meth:`score_vehicles` the windows of a run share each step's embedding, and only the
+        As in :meth:`starts_errors` the windows of a run share each step's embedding, and only the
         last step of each window is propagated and decoded (as :class:`SaberStepScorer` does): equal
         to the window-by-window score to float tolerance. Models scored by sampling or propagated by
         an LSTM are scored window by window.
