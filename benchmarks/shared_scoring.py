@@ -5,11 +5,12 @@
 
 For each run, the offline score (``score_vehicles``) and the causal score (``causal_vehicle_scores``)
 of a split, computed two ways in one process: window by window (:class:`~saber_sim.models.base.Detector`'s
-own methods: every window through the whole network) and as the detector computes them (SABeR's
-family: each step's embedding and lane features computed once for the consecutive windows that hold the
-same vehicles, and the causal score propagated and decoded at each window's last step only). Reported:
-the best of ``--repeats`` wall-clock times of each, their ratio, and the largest difference between the
-two scores (0 where they agree to the bit). Times depend on the machine: give it, and the commit, with them.
+own ``starts_errors`` and ``causal_vehicle_scores``: every window through the whole network) and as the
+detector computes them (SABeR's family: each step's embedding and lane features computed once for the
+consecutive windows that hold the same vehicles, and the causal score propagated and decoded at each
+window's last step only). Reported: the best of ``--repeats`` wall-clock times of each, their ratio, and
+the largest difference between the two scores (0 where they agree to the bit). Times depend on the
+machine: give it, and the commit, with them.
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ import numpy as np
 import torch
 
 from saber_sim.cli import run_reporting_errors
-from saber_sim.features import FrameTensors, window_starts
+from saber_sim.features import FrameTensors, scatter_window_scores, window_starts
 from saber_sim.models.base import Detector
 from saber_sim.offline.training import load_splits
 from saber_sim.runs import detector_and_preset
@@ -44,6 +45,12 @@ def best_time(
         out = score(frames)
         best = min(best, time.perf_counter() - start)
     return best, out
+
+
+def _errors(cls: type[Detector], detector: Detector, frames: FrameTensors) -> tuple[np.ndarray, np.ndarray]:
+    """The window starts of ``frames`` and the errors of their windows by ``cls``'s ``starts_errors``."""
+    starts = window_starts(frames, detector.window)
+    return starts, cls.starts_errors(detector, frames, starts)
 
 
 def largest_difference(a: np.ndarray, b: np.ndarray) -> float:
@@ -70,9 +77,12 @@ def main(argv: list[str] | None = None) -> None:
     print("|---|---|---:|---:|---:|---:|")
     for run in args.runs:
         detector, _ = detector_and_preset(run)
+        window_by_window = {
+            "score_vehicles": lambda f, d=detector: scatter_window_scores(f, *_errors(Detector, d, f)),
+            "causal_vehicle_scores": lambda f, d=detector: Detector.causal_vehicle_scores(d, f),
+        }
         for score in SCORES:
-            window_by_window = getattr(Detector, score).__get__(detector)  # the base class's method, bound
-            alone, a = best_time(window_by_window, frames, args.repeats)
+            alone, a = best_time(window_by_window[score], frames, args.repeats)
             shared, b = best_time(getattr(detector, score), frames, args.repeats)
             diff = largest_difference(a, b)
             print(f"| {run} | {score} | {alone:.2f} | {shared:.2f} | {alone / shared:.1f}x | {diff:.3g} |")

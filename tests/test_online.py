@@ -14,7 +14,7 @@ import envs
 from envs.road import RoadGeometry
 from policies.behaviour import get_behaviour
 from saber_sim.data.recorder import Recorder, StableIds
-from saber_sim.features import WINDOW, FrameTensors, gather
+from saber_sim.features import WINDOW, FrameTensors, gather, window_starts
 from saber_sim.models import detector_class
 from saber_sim.models.base import Detector
 from saber_sim.models.cvm import CVM
@@ -212,11 +212,11 @@ def test_step_scorer_equals_window_errors_through_churn(name):
 
 
 @pytest.mark.parametrize("name", ["saber-vae", "att-lstm-vae", "vv-rae", "rae-pred", "saber-vae+cvm"])
-@pytest.mark.parametrize("score", ["causal_vehicle_scores", "score_vehicles"])
-def test_scores_equal_window_by_window_through_churn(name, score):
+@pytest.mark.parametrize("method", ["causal_vehicle_scores", "starts_errors"])
+def test_scores_equal_window_by_window_through_churn(name, method):
     """Steps embedded once for all the windows that hold the same vehicles (an ensemble: each member's own
-    scores, combined): the scores of each window alone, over an episode boundary, with windows of at most 7
-    starts sharing a run."""
+    scores, combined): the errors of each window alone (``Detector``'s methods, through ``window_errors``),
+    over an episode boundary, with windows of at most 7 starts sharing a run."""
     frames = _churning_frames(episodes=2)
     members = [detector_class(m)() for m in name.split("+")]
     for member in members:
@@ -224,8 +224,9 @@ def test_scores_equal_window_by_window_through_churn(name, score):
     det = Ensemble(members) if len(members) > 1 else members[0]
     if len(members) > 1:
         det.set_scales(frames)
-    shared = getattr(det, score)(frames)
-    alone = getattr(Detector, score)(det, frames)
+    args = (frames,) if method == "causal_vehicle_scores" else (frames, window_starts(frames))
+    shared = getattr(det, method)(*args)
+    alone = getattr(Detector, method)(det, *args)
     np.testing.assert_array_equal(np.isnan(shared), np.isnan(alone))
     assert np.isfinite(alone).sum() > 100
     np.testing.assert_allclose(shared, alone, rtol=0, atol=1e-6)

@@ -65,11 +65,21 @@ class Ensemble(Detector):
         return self._combine([m.window_errors(batch) for m in self.members])
 
     def starts_errors(self, frames: FrameTensors, starts: np.ndarray) -> np.ndarray:
+        """Every member's own errors, combined, where a member has a way of its own (else one pass for all)."""
+        if not self._own_way("starts_errors"):
+            return super().starts_errors(frames, starts)
         return self._combine([m.starts_errors(frames, starts) for m in self.members])
 
     def causal_vehicle_scores(self, frames: FrameTensors) -> np.ndarray:
-        """Every member's own causal scores (the members share the window), combined as :meth:`window_errors` is."""
+        """Every member's own causal scores (the members share the window), combined, where a member has a way
+        of its own (else one pass for all)."""
+        if not self._own_way("causal_vehicle_scores"):
+            return super().causal_vehicle_scores(frames)
         return self._combine([m.causal_vehicle_scores(frames) for m in self.members])
+
+    def _own_way(self, method: str) -> bool:
+        """Whether a member computes ``method`` otherwise than window by window (each member then scores alone)."""
+        return any(getattr(type(m), method) is not getattr(Detector, method) for m in self.members)
 
     def step_scorer(self) -> StepScorer:
         """Every member's own step scorer, combined as :meth:`window_errors` is."""
