@@ -5,6 +5,8 @@ simulator. Scores are per vehicle per step; higher means more abnormal.
 
 - :meth:`Detector.window_errors`: per-step errors of a batch of windows, ``(B, T, N)``, NaN
   where a window gives no score (absent vehicle, or a step without a prediction).
+- :meth:`Detector.starts_errors`: those errors for the windows of a recording starting at given
+  frames, ``(W, T, N)``; batch by batch here, cheaper where a model can share work between windows.
 - :meth:`Detector.score_vehicles`: the paper's offline score, the mean of those errors over
   every window containing the step, ``(F, N)``.
 - :meth:`Detector.decision_function`: the frame score ``AS_t``, max over vehicles, ``(F,)``.

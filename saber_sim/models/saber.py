@@ -23,7 +23,9 @@ steps 0..T'-2), in scaled units, as the paper writes it (norm, not squared), plu
 ``beta1 * KL(propagated)`` and ``beta2 * KL(current)``, each KL summed over latent dimensions.
 Score: the one-step prediction error ``||X_{t+1} - X_hat_{t+1}||_2`` [m]; step 0 is NaN.
 Online, :class:`SaberStepScorer` scores the last step of one window per step, reusing the
-previous window's embeddings.
+previous window's embeddings; offline, the consecutive windows of a recording that hold the same
+vehicles share each step's embedding and lane features (:meth:`SaberDetector.starts_errors`,
+:meth:`SaberDetector.causal_vehicle_scores`).
 """
 
 from __future__ import annotations
