@@ -9,7 +9,8 @@ The first detector given (runs first, then untrained ``--model`` s) is run alone
 together (:func:`saber_sim.online.closed_loop.closed_loop_compare`, every MAAD class, one false alarm
 per hour by default), each recording a new drive cache in a temporary folder as a first run does; then each
 again on the cache it recorded, which drives none of the shared drives. Prints the four wall times
-and what each added detector costs against the first one's run, fresh and cached. The target, an
+and what each added detector costs against the first one's run, fresh and cached, and each run's time
+split into its parts (``saber_sim.online.closed_loop.PARTS``): what an added detector spends where. The target, an
 added detector at most a quarter of the first one's run time, is reported, not asserted. Run it
 alone on the machine: the four runs are one after the other in this process.
 """
@@ -24,7 +25,7 @@ from pathlib import Path
 
 from saber_sim.cli import run_reporting_errors
 from saber_sim.data.presets import MAAD_CLASSES
-from saber_sim.online.closed_loop import RATES, closed_loop_compare
+from saber_sim.online.closed_loop import PARTS, RATES, closed_loop_compare
 from saber_sim.runs import detectors_and_preset
 from saber_sim.util.errors import UserError
 
@@ -49,8 +50,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     return p.parse_args(argv)
 
 
-def timed_runs(detectors: list, preset, args: argparse.Namespace, folder: Path) -> dict[str, float]:
-    """Wall times [s] of the first detector alone and of all, fresh (recording a cache) and on that cache."""
+def timed_runs(detectors: list, preset, args: argparse.Namespace, folder: Path) -> dict[str, dict[str, float]]:
+    """Wall times [s] of the first detector alone and of all, fresh (recording a cache) and on that cache: per
+    run its ``total`` and each of its parts (:data:`~saber_sim.online.closed_loop.PARTS`)."""
     options = dict(
         episodes_per_class=args.episodes,
         false_alarms_per_hour=args.false_alarms_per_hour,
@@ -65,15 +67,17 @@ def timed_runs(detectors: list, preset, args: argparse.Namespace, folder: Path) 
     out = {}
     for run in ("fresh", "cached"):
         for name, chosen in (("alone", detectors[:1]), ("all", detectors)):
+            times: dict[str, float] = {}
             start = time.perf_counter()
-            closed_loop_compare(chosen, preset, args.behaviours, cache=folder / name, **options)
-            out[f"{name} {run}"] = time.perf_counter() - start
+            closed_loop_compare(chosen, preset, args.behaviours, cache=folder / name, timings=times, **options)
+            out[f"{name} {run}"] = {"total": time.perf_counter() - start, **times}
     return out
 
 
-def cost_markdown(times: dict[str, float], names: list[str]) -> str:
-    """The four times and each added detector's share of the first one's run, fresh and cached."""
+def cost_markdown(times: dict[str, dict[str, float]], names: list[str]) -> str:
+    """The four times, each added detector's share of the first one's run, fresh and cached, and where it goes."""
     added = len(names) - 1
+    first = times["alone fresh"]["total"]
     lines = [
         f"Detectors: {', '.join(names)} (the first alone, then all {len(names)})",
         "",
@@ -81,10 +85,20 @@ def cost_markdown(times: dict[str, float], names: list[str]) -> str:
         "|---|---|---|---|---|",
     ]
     for run in ("fresh", "cached"):
-        alone, both = times[f"alone {run}"], times[f"all {run}"]
+        alone, both = times[f"alone {run}"]["total"], times[f"all {run}"]["total"]
         each = (both - alone) / added
-        lines.append(f"| {run} | {alone:.1f} | {both:.1f} | {each:.1f} | {each / times['alone fresh']:.0%} |")
-    share = (times["all fresh"] - times["alone fresh"]) / added / times["alone fresh"]
+        lines.append(f"| {run} | {alone:.1f} | {both:.1f} | {each:.1f} | {each / first:.0%} |")
+    lines += [
+        "",
+        "| part [s] | " + " | ".join(times) + " | each added detector, fresh |",
+        "|---" * (len(times) + 2) + "|",
+    ]
+    for part, label in PARTS.items():
+        each = (times["all fresh"].get(part, 0.0) - times["alone fresh"].get(part, 0.0)) / added
+        lines.append(
+            f"| {label} | " + " | ".join(f"{t.get(part, 0.0):.1f}" for t in times.values()) + f" | {each:.1f} |"
+        )
+    share = (times["all fresh"]["total"] - first) / added / first
     met = "met" if share <= TARGET else "missed"
     lines += ["", f"Target: an added detector at most {TARGET:.0%} of the first one's run time: {share:.0%}, {met}"]
     return "\n".join(lines)

@@ -254,6 +254,12 @@ def test_the_closed_loop_cost_times_the_first_detector_alone_and_all_fresh_and_c
     rows = {line.split(" | ")[0].strip("| "): line.split(" | ")[1:] for line in printed if line.startswith("| ")}
     assert {"fresh", "cached"} <= set(rows)
     assert all(float(rows[run][i]) > 0 for run in ("fresh", "cached") for i in (0, 1))
+    parts = {label: [float(x.strip(" |")) for x in rows[label]] for label in bench.PARTS.values()}
+    alone, both = (sum(p[i] for p in parts.values()) for i in (0, 1))  # the fresh runs' parts
+    rounding = 0.05 * (len(parts) + 1)  # every figure is printed to 0.1 s
+    assert 0 < alone <= float(rows["fresh"][0]) + rounding and 0 < both <= float(rows["fresh"][1]) + rounding
+    shared, alarms = (parts[bench.PARTS[p]] for p in ("shared", "alarms"))
+    assert shared[0] > 0 and alarms[0] > 0 and shared[2] < shared[0]  # the cached runs drive no shared drive
     assert printed[-1].startswith("Target: an added detector at most 25% of the first one's run time: ")
     with pytest.raises(UserError, match="give at least two detectors"):
         bench.main(["--model", "cvm", "--preset", "tiny"])

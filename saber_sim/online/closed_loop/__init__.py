@@ -60,9 +60,11 @@ Definitions (dt the policy step [s]):
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
-from collections.abc import Mapping, Sequence
+import time
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import replace
 from pathlib import Path
 
@@ -192,6 +194,7 @@ def closed_loop_compare(
     workers: int = 1,
     progress: bool = False,
     cache: str | os.PathLike | None = None,
+    timings: dict[str, float] | None = None,
 ) -> list[dict]:
     """:func:`closed_loop_eval` of several detectors on the same episodes: one report per detector.
 
@@ -201,9 +204,10 @@ def closed_loop_compare(
     runs of the same settings (:mod:`saber_sim.online.closed_loop.cache`). ``per_regime``: alarm rules
     calibrated per driving regime (:mod:`saber_sim.online.alarms`; False: the baseline CUSUM), their CUSUM
     reference the ``reference_quantile`` of normal scores, a spike limit spending ``spike_share`` of each budget
-    (0: none). Definitions in the module
-    docstring; each report is built by :func:`saber_sim.online.closed_loop.report.build_report`.
+    (0: none). ``timings``: gets the wall time [s] of each part of the run (:data:`PARTS`). Definitions in the
+    module docstring; each report is built by :func:`saber_sim.online.closed_loop.report.build_report`.
     """
+    clock = _Clock(timings)
     alarms = list(alarms) if alarms is not None else [None] * len(detectors)
     given = {a.false_alarms_per_hour for a in alarms if a is not None}
     if len(given) > 1:
@@ -227,12 +231,23 @@ def closed_loop_compare(
         "calibration_hours": calibration_hours,
         "normal_hours": normal_hours,
     }
-    shared = _shared_drives(setup, egos, behaviours, anomaly, sizes, workers, progress, Path(cache) if cache else None)
+    with clock("shared"):
+        folder = Path(cache) if cache else None
+        shared = _shared_drives(setup, egos, behaviours, anomaly, sizes, workers, progress, folder)
     rules_of, wanted = [], []
     for which, alarm in enumerate(alarms):
-        rules = calibrate_rules(
-            setup, which, shared["calibration"], rates, seed, behaviours, per_regime, reference_quantile, spike_share
-        )
+        with clock("calibration"):
+            rules = calibrate_rules(
+                setup,
+                which,
+                shared["calibration"],
+                rates,
+                seed,
+                behaviours,
+                per_regime,
+                reference_quantile,
+                spike_share,
+            )
         if alarm is not None:
             rules[rate] = alarm
         rules_of.append(rules)
@@ -246,22 +261,49 @@ def closed_loop_compare(
         )
     warned: list[dict] = [{} for _ in detectors]
     for ego in egos:
-        drives = _alarm_drives(setup, ego, anomaly, shared["unwarned"][ego.name], wanted, workers, progress)
+        with clock("alarms"):
+            drives = _alarm_drives(setup, ego, anomaly, shared["unwarned"][ego.name], wanted, workers, progress)
         for which, want in enumerate(wanted):
             warned[which][ego.name] = {d: {r: drives[which][d, r] for dd, r in want if dd == d} for d in delays}
-    return [
-        build_report(
-            setup,
-            which,
-            behaviours,
-            {**shared, "alarms": warned[which]},
-            rules,
-            rate,
-            seed,
-            episodes_per_class,
-        )
-        for which, rules in enumerate(rules_of)
-    ]
+    with clock("reports"):
+        return [
+            build_report(
+                setup,
+                which,
+                behaviours,
+                {**shared, "alarms": warned[which]},
+                rules,
+                rate,
+                seed,
+                episodes_per_class,
+            )
+            for which, rules in enumerate(rules_of)
+        ]
+
+
+#: the parts of a :func:`closed_loop_compare` run that its ``timings`` time
+PARTS = {
+    "shared": "the shared drives (driven or read from the cache) and every detector's scores of them",
+    "calibration": "every detector's alarm rules, calibrated",
+    "alarms": "the alarm-warned drives",
+    "reports": "the reports",
+}
+
+
+class _Clock:
+    """Adds the wall time of each ``with clock(part)`` block to ``timings[part]`` (None: times nothing)."""
+
+    def __init__(self, timings: dict[str, float] | None) -> None:
+        self.timings = timings
+
+    @contextlib.contextmanager
+    def __call__(self, part: str) -> Iterator[None]:
+        start = time.perf_counter()
+        try:
+            yield
+        finally:
+            if self.timings is not None:
+                self.timings[part] = self.timings.get(part, 0.0) + time.perf_counter() - start
 
 
 def _shared_drives(
