@@ -57,12 +57,12 @@ def build_report(
     first = drives["unwarned"][egos[0]]
     normal_hours = hours_of(drives["normal"])
     delays = sorted(drives["alarms"][egos[0]])
-    curve = []
+    curve, detected_at = [], {}  # detected_at: per budget, each anomaly drive's detection delay
     for r, rule in sorted(rules.items()):
         if rule is None:
             curve.append({"false_alarms_per_hour": r, "detected": None, "needs_calibration_hours": MIN_EVENTS / r})
             continue
-        delays_r = detections(first, rule.in_alarm, dt, which)
+        delays_r = detected_at[r] = detections(first, rule.in_alarm, dt, which)
         curve.append(
             {
                 "false_alarms_per_hour": r,
@@ -82,8 +82,8 @@ def build_report(
             }
         )
     rule = rules[rate]
-    classes = {b: _class_summary(drives, egos, rate, first, rule, dt, which, b) for b in behaviours}
-    overall = _class_summary(drives, egos, rate, first, rule, dt, which, None)
+    classes = {b: _class_summary(drives, egos, rate, first, detected_at[rate], b) for b in behaviours}
+    overall = _class_summary(drives, egos, rate, first, detected_at[rate], None)
     dangerous = [b for b, c in classes.items() if _dangerous(c[egos[0]]["unwarned"])]
     budgets = [r for r in sorted(rules) if rules[r] is not None and SUMMARY_BUDGETS[0] <= r <= SUMMARY_BUDGETS[1]]
     episodes = [
@@ -167,13 +167,19 @@ def _warned_summary(drives: Mapping, name: str, warned: Sequence[Drive], behavio
 
 
 def _class_summary(
-    drives: Mapping, egos: Sequence[str], rate: float, first: Sequence[Drive], rule, dt, which, behaviour
+    drives: Mapping,
+    egos: Sequence[str],
+    rate: float,
+    first: Sequence[Drive],
+    detected: Sequence[float | None],
+    behaviour: str | None,
 ) -> dict:
+    """The drives of ``behaviour`` (None: all) at budget ``rate``, whose rule detects ``first`` after ``detected``."""
     pick = _pick(first, behaviour)
     out = {
         "episodes": len(pick),
         "started": sum(first[i].started for i in pick),
-        **_detection_of(first, detections(first, rule.in_alarm, dt, which), behaviour),
+        **_detection_of(first, detected, behaviour),
     }
     for name in egos:
         out[name] = {
