@@ -37,11 +37,9 @@ def steer_along(
     lane_heading = lane.heading_at(s + sign * speed * TAU_PURSUIT) + (np.pi if reverse else 0.0)
     lateral_speed = lateral_speed - KP_LATERAL * (r - lateral)
     if max_lateral_speed is not None:
-        lateral_speed = _clip(float(lateral_speed), -max_lateral_speed, max_lateral_speed)
+        lateral_speed = _clip(lateral_speed, -max_lateral_speed, max_lateral_speed)
     # Seen from a car going against the lane, the lane's lateral axis points to its left.
-    heading_ref = lane_heading + sign * _clip(
-        float(np.arcsin(_clip(lateral_speed / speed, -1, 1))), -np.pi / 4, np.pi / 4
-    )
+    heading_ref = lane_heading + sign * _clip(np.arcsin(_clip(lateral_speed / speed, -1, 1)), -np.pi / 4, np.pi / 4)
     return steering_for_heading(vehicle, heading_ref)
 
 
@@ -50,16 +48,17 @@ def steering_for_heading(vehicle: Vehicle, heading_ref: float) -> float:
     speed = utils.not_zero(abs(vehicle.speed))
     heading_rate = KP_HEADING * utils.wrap_to_pi(heading_ref - vehicle.heading)
     slip = np.arcsin(_clip(vehicle.LENGTH / 2 / speed * heading_rate, -1, 1))
-    return _clip(float(np.arctan(2 * np.tan(slip))), -MAX_STEERING, MAX_STEERING)
+    return _clip(np.arctan(2 * np.tan(slip)), -MAX_STEERING, MAX_STEERING)
 
 
 def speed_toward(vehicle: Vehicle, target_speed: float, gain: float = 1 / 0.6, limit: float = 6.0) -> float:
     """Proportional acceleration command [m/s2] towards ``target_speed`` [m/s], bounded by ``limit``."""
-    return _clip(float(gain * (target_speed - vehicle.speed)), -limit, limit)
+    return _clip(gain * (target_speed - vehicle.speed), -limit, limit)
 
 
 def _clip(x: float, low: float, high: float) -> float:
-    """``np.clip`` of a scalar (NaN stays NaN), without numpy's per-call cost: these run every frame for every car."""
+    """``np.clip`` of a scalar as a Python float (NaN stays NaN), without numpy's per-call cost: these run every
+    frame for every car."""
     return float(min(max(x, low), high))
 
 

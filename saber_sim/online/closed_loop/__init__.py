@@ -207,7 +207,6 @@ def closed_loop_compare(
     (0: none). ``timings``: gets the wall time [s] of each part of the run (:data:`PARTS`). Definitions in the
     module docstring; each report is built by :func:`saber_sim.online.closed_loop.report.build_report`.
     """
-    clock = _Clock(timings)
     alarms = list(alarms) if alarms is not None else [None] * len(detectors)
     given = {a.false_alarms_per_hour for a in alarms if a is not None}
     if len(given) > 1:
@@ -231,12 +230,12 @@ def closed_loop_compare(
         "calibration_hours": calibration_hours,
         "normal_hours": normal_hours,
     }
-    with clock("shared"):
+    with _timed(timings, "shared"):
         folder = Path(cache) if cache else None
         shared = _shared_drives(setup, egos, behaviours, anomaly, sizes, workers, progress, folder)
     rules_of, wanted = [], []
     for which, alarm in enumerate(alarms):
-        with clock("calibration"):
+        with _timed(timings, "calibration"):
             rules = calibrate_rules(
                 setup,
                 which,
@@ -261,11 +260,11 @@ def closed_loop_compare(
         )
     warned: list[dict] = [{} for _ in detectors]
     for ego in egos:
-        with clock("alarms"):
+        with _timed(timings, "alarms"):
             drives = _alarm_drives(setup, ego, anomaly, shared["unwarned"][ego.name], wanted, workers, progress)
         for which, want in enumerate(wanted):
             warned[which][ego.name] = {d: {r: drives[which][d, r] for dd, r in want if dd == d} for d in delays}
-    with clock("reports"):
+    with _timed(timings, "reports"):
         return [
             build_report(
                 setup,
@@ -290,20 +289,15 @@ PARTS = {
 }
 
 
-class _Clock:
-    """Adds the wall time of each ``with clock(part)`` block to ``timings[part]`` (None: times nothing)."""
-
-    def __init__(self, timings: dict[str, float] | None) -> None:
-        self.timings = timings
-
-    @contextlib.contextmanager
-    def __call__(self, part: str) -> Iterator[None]:
-        start = time.perf_counter()
-        try:
-            yield
-        finally:
-            if self.timings is not None:
-                self.timings[part] = self.timings.get(part, 0.0) + time.perf_counter() - start
+@contextlib.contextmanager
+def _timed(timings: dict[str, float] | None, part: str) -> Iterator[None]:
+    """Adds the block's wall time [s] to ``timings[part]`` (None: times nothing)."""
+    start = time.perf_counter()
+    try:
+        yield
+    finally:
+        if timings is not None:
+            timings[part] = timings.get(part, 0.0) + time.perf_counter() - start
 
 
 def _shared_drives(
