@@ -184,6 +184,10 @@ class Ego:
     name: ClassVar[str] = ""  #: snake_case, unique among the egos of a run
     #: the env's ``config["action"]`` this ego drives with
     action: ClassVar[dict[str, Any]] = {"type": "DiscreteMetaAction", "target_speeds": list(TARGET_SPEEDS)}
+    #: ``act`` may be tried: it draws no randomness and changes nothing but this object's attributes and the
+    #: controlled vehicle's ``target_lane_index``. The closed loop then tries each of a step's warnings on a copy of
+    #: the ego and simulates the drives whose egos act alike (the same action, ego and target lane) as one.
+    trial_acts: ClassVar[bool] = False
 
     def reset(self, env) -> None:
         """Called after every env reset, before the first :meth:`act` (per-episode state goes here)."""
@@ -214,6 +218,7 @@ class PassiveEgo(Ego):
 
     name = "passive"
     action = CONTINUOUS
+    trial_acts = True
 
     def __init__(
         self,

@@ -583,20 +583,29 @@ def test_a_delayed_alarm_raises_the_warned_egos_delay_by_exactly_the_delay():
 DELAYS = (5, 5, 0, 10)  # [steps] the four rules' alarms 1, 1, 0 and 2 s late
 
 
-def test_drives_simulated_as_one_while_warned_alike_equal_drives_from_the_start(monkeypatch):
+RULES = [AlarmRule(0.5, threshold, 1.0, {}) for threshold in (1.0, 5.0, 20.0, 1e12)]  # CVM's: 3 warn, 1 never
+
+
+@pytest.fixture
+def advanced(monkeypatch):
+    """A count of the simulated policy steps (``DividedHighwayEnv.advance`` calls)."""
+    count = [0]
+    advance = DividedHighwayEnv.advance
+
+    def counted(self):
+        count[0] += 1
+        advance(self)
+
+    monkeypatch.setattr(DividedHighwayEnv, "advance", counted)
+    return count
+
+
+def test_drives_simulated_as_one_while_warned_alike_equal_drives_from_the_start(advanced):
     setup = Setup(get_preset("tiny"), (CVM(),), background_vehicles=1)
     ego = ReactiveEgo()
     episodes = plan(setup.preset, ["wrong_way", "right_spreading"], 1, 0.0, 0, "anomaly")
     env = DividedHighwayEnv(config=setup.env_config(ego))
-    rules = [AlarmRule(0.5, threshold, 1.0, {}) for threshold in (1.0, 5.0, 20.0, 1e12)]
-    advanced = [0]
-    advance = DividedHighwayEnv.advance
-
-    def counted(self):
-        advanced[0] += 1
-        advance(self)
-
-    monkeypatch.setattr(DividedHighwayEnv, "advance", counted)
+    rules = RULES
 
     def branched(watched):
         """The drives of ``(rule, delay, detector)`` s (two CVM objects), and the simulated steps they took."""
@@ -625,6 +634,32 @@ def test_drives_simulated_as_one_while_warned_alike_equal_drives_from_the_start(
         other = AlarmRule(0.5, 2.0, 1.0, {})  # a rule of the other detector only
         (mixed, _), (own, _) = (branched([(rules[1], 0, 0), (other, 0, 1)]), branched([(other, 0, 0)]))
         assert mixed[1].to_json() == own[0].to_json() == alarm_drive(env, ego, ep, CVM(), other, block)[0].to_json()
+
+
+class _UntriedEgo(ReactiveEgo):
+    """The reactive ego whose steps the closed loop may not try: its drives split at every warning that differs."""
+
+    name = "untried"
+    trial_acts = False
+
+
+def test_drives_whose_ego_acts_alike_on_other_warnings_stay_one_simulation(advanced):
+    setup = Setup(get_preset("tiny"), (CVM(),), background_vehicles=1)
+    episodes = plan(setup.preset, ["wrong_way", "right_spreading", "tailgating"], 1, 0.0, 0, "anomaly")
+    steps, drives = {}, {}
+    for ego in (ReactiveEgo(), _UntriedEgo()):
+        env = DividedHighwayEnv(config=setup.env_config(ego))
+        steps[ego.name], drives[ego.name] = 0, []
+        for ep in episodes:
+            (unwarned,) = run_drives(setup, ego, "unwarned", [ep])
+            watches = [Watch(rule, delay) for rule, delay in zip(RULES, DELAYS)]
+            scorers = {0: live_scorer(CVM(), setup.preset.block)}
+            known = {0: scores_by_step(unwarned, 0)}
+            advanced[0] = 0
+            drives[ego.name] += branched_drives(env, ego, ep, scorers, watches, [0] * len(watches), known)
+            steps[ego.name] += advanced[0]
+    assert [d.to_json() for d in drives["reactive"]] == [d.to_json() for d in drives["untried"]]
+    assert steps["reactive"] < steps["untried"]
 
 
 def test_several_detectors_in_one_run_give_each_detectors_results_alone(tiny_reports):

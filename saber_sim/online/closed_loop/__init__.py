@@ -23,10 +23,11 @@ episodes are driven unwarned by the first ego. Unwarned and oracle drives do not
 any detector: they are driven once for every detector of a run, and with ``cache`` once for
 every run with the same settings. An alarm-warned drive equals the unwarned one up to the
 first step an alarm reaches the ego; the alarm-warned drives of an episode (every detector,
-budget and delay) are simulated as one while their ego is warned alike (about the same vehicles
-with the same scores, or about nothing), each detector scoring each step once, with the recorded
-scores while that simulation still is the unwarned drive and live after it; each is copied off at
-the first step its warning differs, and a drive no alarm ever reaches is taken as the unwarned drive.
+budget and delay) are simulated as one while their ego acts alike (warned alike: about the same
+vehicles with the same scores, or about nothing; or, an ego whose ``trial_acts`` allows it, warned
+otherwise but acting the same), each detector scoring each step once, with the recorded scores
+while that simulation still is the unwarned drive and live after it; each is copied off at the
+first step its ego acts otherwise, and a drive no alarm ever reaches is taken as the unwarned drive.
 
 Alarms. The rule (:mod:`saber_sim.online.alarms`) is calibrated on the calibration episodes'
 causal per-vehicle scores, per driving regime by default (each regime its own reference), to
@@ -376,7 +377,7 @@ def _alarm_drives(
 ) -> list[dict[tuple[float, float], list[Drive]]]:
     """Per detector, ``ego``'s drives warned by its alarms, per ``(delay [s], budget)`` of ``wanted[which]`` (its
     rule and the delay in steps): simulated where an alarm reaches the ego (the drives of an episode, of every
-    detector, as one while they are warned alike), the unwarned drive elsewhere (see the module docstring)."""
+    detector, as one while their ego acts alike), the unwarned drive elsewhere (see the module docstring)."""
     jobs: list[list[tuple[int, tuple[float, float]]]] = [[] for _ in unwarned]  # per episode: (detector, key)
     for which, want in enumerate(wanted):
         keys, rules = list(want), list(want.values())

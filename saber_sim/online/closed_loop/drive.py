@@ -4,11 +4,13 @@ from __future__ import annotations
 
 import copy
 import math
+import pickle
 import sys
 import traceback
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Any
 
 import pandas as pd
 from tqdm.auto import tqdm
@@ -23,7 +25,7 @@ from saber_sim.features import frame_tensors, regime
 from saber_sim.models.base import Detector
 from saber_sim.online.alarms import AlarmRule
 from saber_sim.online.closed_loop.episodes import Episode
-from saber_sim.online.closed_loop.warnings import Oracle, Unwarned, Warned, Watch, live_scorer
+from saber_sim.online.closed_loop.warnings import NOTHING, Oracle, Unwarned, Warned, Watch, live_scorer
 from saber_sim.online.safety import time_to_collision
 from saber_sim.online.scorer import LiveScorer
 from saber_sim.scoring import score_frames
@@ -139,11 +141,13 @@ def branched_drives(
 
     ``watches[i]`` applies its rule to the scores of ``scorers[of[i]]`` (detectors' live scorers,
     by detector index), whose per-vehicle scores of the unwarned drive are ``known[of[i]]`` by step. Drives
-    whose ego has been warned alike at every step so far (about the same vehicles with the same
-    scores, or about nothing, where :class:`~policies.ego.Ego` acts as unwarned whatever the
-    scores) are in the same state: they are simulated as one and each detector scores the step
-    once (with the known scores while the simulation still is the unwarned drive, live after
-    it); a drive goes its own way from a copy of the simulation at the first step its warning differs.
+    whose ego has acted alike at every step so far are in the same state: they are simulated as one and
+    each detector scores the step once (with the known scores while the simulation still is the unwarned
+    drive, live after it); a drive goes its own way from a copy of the simulation at the first step its
+    ego acts otherwise. Egos act alike when warned alike (about the same vehicles with the same scores, or
+    about nothing, where :class:`~policies.ego.Ego` acts as unwarned whatever the scores), and an ego whose
+    ``trial_acts`` allows it is tried on each warning: warned otherwise, it acts alike when its action, its
+    own state and its target lane come out the same (a warning it does not react to).
     """
     env.reset(seed=episode.env_seed, options={"config": episode.env_config()})
     ego.reset(env)
@@ -157,8 +161,8 @@ def branched_drives(
     while todo:
         branch = todo.pop()
         while True:
-            if branch.warned is not None:
-                branch.env.action_type.act(_act(branch.ego, branch.env, *branch.warned))
+            if branch.action is not None:
+                branch.env.action_type.act(branch.action)
                 branch.env.advance()
                 branch.progress.t += 1
             if steps.see(branch):
@@ -176,7 +180,7 @@ class _Branch:
     members: list[int]
     progress: _Progress
     unwarned: bool = True  # still the unwarned drive: its known scores hold
-    warned: Warned | None = None  # what the ego acts on at the step seen last
+    action: Any = None  # the ego's action at the step seen last (None: no step seen yet)
 
 
 @dataclass
@@ -208,16 +212,90 @@ class _Steps:
         for i in branch.members:
             warned, scores = seen[i]
             alike.setdefault((warned, tuple(sorted(scores.items()))) if warned else None, []).append(i)
-        (key, members), *others = alike.items()
-        for other, group in others:
-            live = {k: branch.live[k] for k in sorted({self.of[i] for i in group})}
+        if len(alike) == 1 and (None in alike or not branch.unwarned) or not branch.ego.trial_acts:
+            groups = [(members, branch.unwarned and key is None, seen[members[0]]) for key, members in alike.items()]
+        else:
+            groups = _tried(branch, [(members, seen[members[0]]) for members in alike.values()], None in alike)
+        (members, unwarned, how), *others = groups
+        for group, alone, other in others:  # copied before ``branch`` takes its step
+            live = self._live(branch, group)
             models = {id(s.detector): s.detector for s in live.values()}  # one model for every copy, not its weights
-            env, ego, live = copy.deepcopy((branch.env, branch.ego, live), models)
-            unwarned = branch.unwarned and other is None
-            self.todo.append(_Branch(env, ego, live, group, replace(branch.progress), unwarned, seen[group[0]]))
-        branch.live = {k: branch.live[k] for k in sorted({self.of[i] for i in members})}
-        branch.members, branch.unwarned, branch.warned = members, branch.unwarned and key is None, seen[members[0]]
+            ego = other.ego if isinstance(other, _Tried) else branch.ego
+            env, ego, live = copy.deepcopy((branch.env, ego, live), models)
+            copied = _Branch(env, ego, live, group, replace(branch.progress), alone)
+            _take(copied, replace(other, ego=ego) if isinstance(other, _Tried) else other)
+            self.todo.append(copied)
+        branch.live, branch.members, branch.unwarned = self._live(branch, members), members, unwarned
+        _take(branch, how)
         return False
+
+    def _live(self, branch: _Branch, members: Sequence[int]) -> dict[int, LiveScorer]:
+        """``branch``'s live scorers that ``members`` watch."""
+        return {k: branch.live[k] for k in sorted({self.of[i] for i in members})}
+
+
+@dataclass(frozen=True)
+class _Tried:
+    """An ego's step tried on a warning: the ego after it, its action and the target lane it left on the vehicle."""
+
+    ego: Ego
+    action: Any
+    lane: object  # the vehicle's target_lane_index, or _NO_LANE
+
+    def key(self) -> bytes:
+        """Equal for steps that leave the drive in the same state."""
+        return pickle.dumps((self.action, self.ego, self.lane))
+
+
+_NO_LANE = "no target lane"  # a vehicle without a target_lane_index attribute
+
+
+def _tried(
+    branch: _Branch, warnings: Sequence[tuple[list[int], Warned]], unwarned_among: bool
+) -> list[tuple[list[int], bool, _Tried]]:
+    """The step of ``branch``'s ego tried on each ``(members, warning)``, members whose egos act alike merged: per
+    merged group its members, whether it is still the unwarned drive, and the step. ``unwarned_among``: one of the
+    warnings is nothing (else the unwarned step is tried too, where the branch still is the unwarned drive)."""
+    steps = [(members, _try(branch.env, branch.ego, warning)) for members, warning in warnings]
+    unwarned = None
+    if branch.unwarned:
+        unwarned = (
+            next(step for (_, w), (_, step) in zip(warnings, steps) if not w[0])
+            if unwarned_among
+            else _try(branch.env, branch.ego, NOTHING)
+        ).key()
+    merged: dict[bytes, tuple[list[int], _Tried]] = {}
+    for members, step in steps:
+        merged.setdefault(step.key(), ([], step))[0].extend(members)
+    return [(members, key == unwarned, step) for key, (members, step) in merged.items()]
+
+
+def _try(env: DividedHighwayEnv, ego: Ego, warning: Warned) -> _Tried:
+    """A copy of ``ego`` acting on ``warning``, the env left as it was."""
+    vehicle = env.vehicle
+    before = getattr(vehicle, "target_lane_index", _NO_LANE)
+    trial = copy.deepcopy(ego)
+    action = _act(trial, env, *warning)
+    step = _Tried(trial, action, getattr(vehicle, "target_lane_index", _NO_LANE))
+    _set_lane(vehicle, before)
+    return step
+
+
+def _set_lane(vehicle, lane: object) -> None:
+    if lane != _NO_LANE:
+        vehicle.target_lane_index = lane
+    elif hasattr(vehicle, "target_lane_index"):
+        del vehicle.target_lane_index
+
+
+def _take(branch: _Branch, how: _Tried | Warned) -> None:
+    """Set the action ``branch``'s ego takes at this step: a step tried (its ego and target lane taken over), or the
+    ego acting on a warning."""
+    if isinstance(how, _Tried):
+        branch.ego, branch.action = how.ego, how.action
+        _set_lane(branch.env.vehicle, how.lane)
+    else:
+        branch.action = _act(branch.ego, branch.env, *how)
 
 
 def _drive_on(
