@@ -643,11 +643,21 @@ class _UntriedEgo(ReactiveEgo):
     trial_acts = False
 
 
+class _UnpicklableEgo(ReactiveEgo):
+    """The reactive ego holding what pickle cannot compare: tried, never found to act alike."""
+
+    name = "unpicklable"
+
+    def reset(self, env) -> None:
+        super().reset(env)
+        self.hook = lambda: None
+
+
 def test_drives_whose_ego_acts_alike_on_other_warnings_stay_one_simulation(advanced):
     setup = Setup(get_preset("tiny"), (CVM(),), background_vehicles=1)
     episodes = plan(setup.preset, ["wrong_way", "right_spreading", "tailgating"], 1, 0.0, 0, "anomaly")
     steps, drives = {}, {}
-    for ego in (ReactiveEgo(), _UntriedEgo()):
+    for ego in (ReactiveEgo(), _UntriedEgo(), _UnpicklableEgo()):
         env = DividedHighwayEnv(config=setup.env_config(ego))
         steps[ego.name], drives[ego.name] = 0, []
         for ep in episodes:
@@ -659,7 +669,8 @@ def test_drives_whose_ego_acts_alike_on_other_warnings_stay_one_simulation(advan
             drives[ego.name] += branched_drives(env, ego, ep, scorers, watches, [0] * len(watches), known)
             steps[ego.name] += advanced[0]
     assert [d.to_json() for d in drives["reactive"]] == [d.to_json() for d in drives["untried"]]
-    assert steps["reactive"] < steps["untried"]
+    assert [d.to_json() for d in drives["unpicklable"]] == [d.to_json() for d in drives["untried"]]
+    assert steps["reactive"] < steps["untried"] == steps["unpicklable"]
 
 
 def test_several_detectors_in_one_run_give_each_detectors_results_alone(tiny_reports):

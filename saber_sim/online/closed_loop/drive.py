@@ -242,9 +242,12 @@ class _Tried:
     action: Any
     lane: object  # the vehicle's target_lane_index, or _NO_LANE
 
-    def key(self) -> bytes:
-        """Equal for steps that leave the drive in the same state."""
-        return pickle.dumps((self.action, self.ego, self.lane))
+    def key(self) -> object:
+        """Equal for steps that leave the drive in the same state (an ego that cannot be pickled: never equal)."""
+        try:
+            return pickle.dumps((self.action, self.ego, self.lane))
+        except (pickle.PicklingError, TypeError, AttributeError):
+            return object()
 
 
 _NO_LANE = "no target lane"  # a vehicle without a target_lane_index attribute
@@ -264,7 +267,7 @@ def _tried(
             if unwarned_among
             else _try(branch.env, branch.ego, NOTHING)
         ).key()
-    merged: dict[bytes, tuple[list[int], _Tried]] = {}
+    merged: dict[object, tuple[list[int], _Tried]] = {}
     for members, step in steps:
         merged.setdefault(step.key(), ([], step))[0].extend(members)
     return [(members, key == unwarned, step) for key, (members, step) in merged.items()]
