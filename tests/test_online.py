@@ -13,6 +13,7 @@ from gymnasium.utils.env_checker import check_env
 import envs
 from envs.road import RoadGeometry
 from policies.behaviour import get_behaviour
+from saber_sim.data.lanes import BLOCK
 from saber_sim.data.recorder import Recorder, StableIds
 from saber_sim.features import WINDOW, FrameTensors, gather, window_starts
 from saber_sim.models import detector_class
@@ -21,6 +22,7 @@ from saber_sim.models.cvm import CVM
 from saber_sim.models.ensemble import Ensemble
 from saber_sim.models.saber import SaberVAE
 from saber_sim.online import INFO_KEYS, AnomalyScoreWrapper
+from saber_sim.online.scorer import LiveScorer, RoadRecording
 from saber_sim.scoring import score_table
 
 TRAFFIC = {"background_vehicles": 6}
@@ -353,6 +355,37 @@ def test_score_ego_false_scores_the_others_and_keeps_the_ego_as_their_neighbour(
     for _ in range(16):
         *_, with_ego = both.step(1)
     assert {k: v for k, v in with_ego["vehicle_scores"].items() if k != ego_id} == info["vehicle_scores"]
+
+
+def test_scorers_sharing_a_recording_see_what_each_sees_recording_its_own(monkeypatch):
+    rows = [0]
+    record = Recorder.rows
+
+    def counted(self, t):
+        rows[0] += 1
+        return record(self, t)
+
+    monkeypatch.setattr(Recorder, "rows", counted)
+    env = gym.make(envs.ENV_ID, config={"ego": "agent", **TRAFFIC}).unwrapped
+
+    def views(shared: bool) -> list:
+        scorers = [LiveScorer(CVM(), score_ego=False), LiveScorer(CVM(), score_ego=True)]
+        env.reset(seed=3)
+        scorers[0].reset(env)
+        scorers[1].reset(env, scorers[0].recording if shared else None)
+        rows[0], out = 0, []
+        for t in range(30):
+            out.append([asdict(live.observe(t)) for live in scorers])
+            env.step(1)
+        return out, rows[0]
+
+    (together, recorded), (alone, twice) = views(True), views(False)
+    assert together == alone and any(view[1]["scores"] for view in together)
+    assert (recorded, twice) == (30, 60)  # one recording of each step for both scorers
+    with pytest.raises(ValueError, match="sensor range"):
+        LiveScorer(CVM(), sensor_range=50.0).reset(env, RoadRecording(env, BLOCK))
+    with pytest.raises(ValueError, match="block"):
+        LiveScorer(CVM(), block=BLOCK + 1).reset(env, RoadRecording(env, BLOCK))
 
 
 # -- alarms and the one-dict convention ---------------------------------------------------

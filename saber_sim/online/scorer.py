@@ -3,15 +3,16 @@
 The engine of :class:`~saber_sim.online.wrapper.AnomalyScoreWrapper` and of the closed loop's
 alarm-warned drives. Each step, :class:`LiveScorer` records the road with the dataset
 :class:`~saber_sim.data.recorder.Recorder` (the same rows, lane nodes and labels as a generated
-dataset), turns the step's rows into per-step features with
-:func:`saber_sim.features.frame_tensors`, keeps the last T' steps of each vehicle, and scores the
+dataset) and turns the step's rows into per-step features with
+:func:`saber_sim.features.frame_tensors` (a :class:`RoadRecording`, which the scorers of several
+detectors on one simulation share), keeps the last T' steps of each vehicle, and scores the
 newest step through :func:`saber_sim.features.gather` and the detector: the same feature code as
 offline, run on one step at a time (the causal score: see the wrapper's docstring).
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 
 import numpy as np
@@ -54,6 +55,63 @@ class Track:
         self.steps += 1
 
 
+@dataclass(frozen=True)
+class RecordedStep:
+    """One step of a live road as recorded: the recorder's rows, their per-step features, regimes and label."""
+
+    frame: FrameTensors | None  # None: no vehicle recorded
+    regimes: dict[int, int]  # {vehicle_id: driving regime index} (saber_sim.features.regime)
+    label: int  # the frame label, max over vehicles
+    acting: int | None  # the id of the vehicle giving that label, None if normal
+    behaviour: str  # "normal" or the acting vehicle's behaviour name
+
+
+class RoadRecording:
+    """A live road recorded step by step with the dataset :class:`~saber_sim.data.recorder.Recorder`, each step
+    built once however many scorers read it (the closed loop's detectors of one simulation share one).
+
+    Args:
+        env: the env (unwrapped), just reset.
+        block: [m] lane-node block length.
+        select: the vehicles recorded at each step, of the road's (default: every one).
+    """
+
+    def __init__(self, env, block: float, select: Callable[[list], list] = list) -> None:
+        self.env = env
+        self.block = block
+        self.dt = 1.0 / env.config["policy_frequency"]  # [s] policy step
+        geometry = getattr(env, "geometry", None)
+        self.recorder = Recorder(
+            env.road,
+            geometry if isinstance(geometry, RoadGeometry) else None,
+            self.dt,
+            0,
+            block,
+            select=select,
+            ids=StableIds(),
+        )
+        self._last: tuple[int, RecordedStep] | None = None
+
+    def step(self, t: int) -> RecordedStep:
+        """Step ``t``, recorded at the first call for it."""
+        if self._last is None or self._last[0] != t:
+            self._last = (t, self._record(t))
+        return self._last[1]
+
+    def _record(self, t: int) -> RecordedStep:
+        cols = self.recorder.rows(t)
+        if cols is None:
+            return RecordedStep(None, {}, 0, None, "normal")
+        frame = frame_tensors(cols, self.dt)
+        steps = regime(frame.X[0] / self.dt)
+        regimes = {vid: int(steps[slot]) for slot, vid in enumerate(frame.vehicle_id[0].tolist())}
+        labels = cols["label"]
+        k = int(np.argmax(labels))
+        if labels[k] == 0:
+            return RecordedStep(frame, regimes, 0, None, "normal")
+        return RecordedStep(frame, regimes, int(labels[k]), int(cols["vehicle_id"][k]), str(cols["behavior"][k]))
+
+
 class LiveScorer:
     """Records a live road step by step and scores its vehicles causally (see the module docstring).
 
@@ -81,25 +139,30 @@ class LiveScorer:
         self.score_ego = score_ego
         self.monitor = AlarmMonitor(alarm) if alarm is not None else None
         self.env = None
-        self.dt: float | None = None  # [s] policy step, read from the env at each reset
         self.tracks: dict[int, Track] = {}
-        self.recorder: Recorder | None = None  #: this episode's recorder, new at each reset
+        self.recording: RoadRecording | None = None  #: this episode's recording, new at each reset
         self.scorer: StepScorer | None = None  #: this episode's scorer, new at each reset
 
-    def reset(self, env) -> None:
-        """Start a new episode on ``env`` (unwrapped), just reset."""
+    @property
+    def recorder(self) -> Recorder | None:
+        """This episode's recorder."""
+        return self.recording.recorder if self.recording is not None else None
+
+    @property
+    def dt(self) -> float | None:
+        """[s] the policy step, read from the env at each reset."""
+        return self.recording.dt if self.recording is not None else None
+
+    def reset(self, env, recording: RoadRecording | None = None) -> None:
+        """Start a new episode on ``env`` (unwrapped), just reset. ``recording``: another scorer's of this
+        episode, read instead of recording the road again (what that one senses: this scorer has the same
+        block and no sensor range of its own)."""
         self.env = env
-        geometry = getattr(env, "geometry", None)
-        self.dt = 1.0 / env.config["policy_frequency"]
-        self.recorder = Recorder(
-            env.road,
-            geometry if isinstance(geometry, RoadGeometry) else None,
-            self.dt,
-            0,
-            self.block,
-            select=self._sensed,
-            ids=StableIds(),
-        )
+        if recording is None:
+            recording = RoadRecording(env, self.block, self._sensed)
+        elif recording.env is not env or recording.block != self.block or self.sensor_range is not None:
+            raise ValueError("a shared recording is of the scorer's env and block, and the scorer has no sensor range")
+        self.recording = recording
         self.tracks = {}
         self.scorer = window_scorer(self.detector)
         if self.monitor is not None:
@@ -111,11 +174,11 @@ class LiveScorer:
         ``known``: this step's scores where they are known already (a drive identical so far to
         a recorded one): they are taken as they are and the detector is not run.
         """
-        cols = self.recorder.rows(t)
-        if cols is None:
+        step = self.recording.step(t)
+        frame = step.frame
+        if frame is None:
             self.tracks = {}
-            return self._view({}, {}, 0, None, "normal")
-        frame = frame_tensors(cols, self.dt)
+            return self._view({}, step)
         T = self.detector.window
         tracks = {}
         for slot, vid in enumerate(frame.vehicle_id[0].tolist()):
@@ -125,14 +188,7 @@ class LiveScorer:
             track.push(frame, slot)
             tracks[vid] = track
         self.tracks = tracks  # departed vehicles dropped
-        scores = dict(known) if known is not None else self._score(t)
-        steps = regime(frame.X[0] / self.dt)
-        regimes = {vid: int(steps[slot]) for slot, vid in enumerate(frame.vehicle_id[0].tolist())}
-        labels = cols["label"]
-        k = int(np.argmax(labels))
-        if labels[k] == 0:
-            return self._view(scores, regimes, 0, None, "normal")
-        return self._view(scores, regimes, int(labels[k]), int(cols["vehicle_id"][k]), str(cols["behavior"][k]))
+        return self._view(dict(known) if known is not None else self._score(t), step)
 
     def _score(self, t: int) -> dict[int, float]:
         T = self.detector.window
@@ -165,11 +221,9 @@ class LiveScorer:
             vehicle_id=np.broadcast_to(ids, (T, len(ids))),
         )
 
-    def _view(
-        self, scores: dict[int, float], regimes: dict[int, int], label: int, acting: int | None, behaviour: str
-    ) -> StepView:
-        alarmed, raised = self.monitor.update(scores, regimes) if self.monitor is not None else ([], [])
-        return StepView(scores, regimes, alarmed, raised, label, acting, behaviour)
+    def _view(self, scores: dict[int, float], step: RecordedStep) -> StepView:
+        alarmed, raised = self.monitor.update(scores, step.regimes) if self.monitor is not None else ([], [])
+        return StepView(scores, step.regimes, alarmed, raised, step.label, step.acting, step.behaviour)
 
     def buffer_sizes(self) -> dict[str, int]:
         """What the scorer holds now, for memory monitoring: tracks, buffered steps, remembered vehicles."""

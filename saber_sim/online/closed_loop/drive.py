@@ -151,8 +151,10 @@ def branched_drives(
     """
     env.reset(seed=episode.env_seed, options={"config": episode.env_config()})
     ego.reset(env)
+    recording = None  # one recording of the road for every detector's scorer
     for live in scorers.values():
-        live.reset(env)
+        live.reset(env, recording)
+        recording = live.recording
     for watch in watches:
         watch.reset()
     out: list[Drive | None] = [None] * len(watches)
