@@ -214,10 +214,11 @@ class _Steps:
         for i in branch.members:
             warned, scores = seen[i]
             alike.setdefault((warned, tuple(sorted(scores.items()))) if warned else None, []).append(i)
-        if len(alike) == 1 and (None in alike or not branch.unwarned) or not branch.ego.trial_acts:
-            groups = [(members, branch.unwarned and key is None, seen[members[0]]) for key, members in alike.items()]
-        else:
+        # tried where egos warned otherwise may act alike, or a warned ego may still act as the unwarned one
+        if branch.ego.trial_acts and (len(alike) > 1 or (branch.unwarned and None not in alike)):
             groups = _tried(branch, [(members, seen[members[0]]) for members in alike.values()], None in alike)
+        else:
+            groups = [(members, branch.unwarned and key is None, seen[members[0]]) for key, members in alike.items()]
         (members, unwarned, how), *others = groups
         for group, alone, other in others:  # copied before ``branch`` takes its step
             live = self._live(branch, group)
@@ -287,7 +288,7 @@ def _try(env: DividedHighwayEnv, ego: Ego, warning: Warned) -> _Tried:
 
 
 def _set_lane(vehicle, lane: object) -> None:
-    if lane != _NO_LANE:
+    if lane is not _NO_LANE:
         vehicle.target_lane_index = lane
     elif hasattr(vehicle, "target_lane_index"):
         del vehicle.target_lane_index
