@@ -57,7 +57,7 @@ class Track:
 
 @dataclass(frozen=True)
 class RecordedStep:
-    """One step of a live road as recorded: the recorder's rows, their per-step features, regimes and label."""
+    """One recorded step of a live road: its per-step features, the vehicles' regimes and the frame label."""
 
     frame: FrameTensors | None  # None: no vehicle recorded
     regimes: dict[int, int]  # {vehicle_id: driving regime index} (saber_sim.features.regime)
