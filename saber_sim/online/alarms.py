@@ -202,9 +202,9 @@ def cusum(scores: np.ndarray, reference: float) -> np.ndarray:
     """``S`` of every stream, ``scores`` ``(streams, steps)`` with NaN where unscored (S = 0 there)."""
     out = np.zeros(scores.shape, float)
     s = np.zeros(scores.shape[0], float)
+    missing, filled = np.isnan(scores), np.nan_to_num(scores)
     for t in range(scores.shape[1]):
-        x = scores[:, t]
-        s = np.where(np.isnan(x), 0.0, np.maximum(0.0, s + np.nan_to_num(x) - reference))
+        s = np.where(missing[:, t], 0.0, np.maximum(0.0, s + filled[:, t] - reference))
         out[:, t] = s
     return out
 

@@ -27,7 +27,7 @@ def streams(
         ids, row = np.unique(vid[keep], return_inverse=True)
         rows.append(row + count)
         columns.append(df["t"].to_numpy(np.int64)[keep])
-        values.append(df[["score", "label", "regime"]].to_numpy(float)[keep])
+        values.append(np.column_stack([df[c].to_numpy(float)[keep] for c in ("score", "label", "regime")]))
         count += len(ids)
     scores, labels = np.full((count, width), np.nan), np.full((count, width), -1)
     regimes = np.zeros((count, width), int)
