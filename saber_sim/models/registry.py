@@ -6,13 +6,19 @@ import importlib
 from typing import Any
 
 from saber_sim.models.base import Detector
+from saber_sim.models.conflict import LateralConflict
 from saber_sim.models.cvm import CVM
 from saber_sim.models.horizon import MultiHorizon
 from saber_sim.models.lane import LaneResidual
 from saber_sim.util.errors import UserError
 
 #: name -> detector class for models without torch.
-_EAGER: dict[str, type[Detector]] = {CVM.name: CVM, LaneResidual.name: LaneResidual, MultiHorizon.name: MultiHorizon}
+_EAGER: dict[str, type[Detector]] = {
+    CVM.name: CVM,
+    LaneResidual.name: LaneResidual,
+    LateralConflict.name: LateralConflict,
+    MultiHorizon.name: MultiHorizon,
+}
 #: name -> "module:Class" for torch models, imported on first use (generation never pays for torch).
 _LAZY: dict[str, str] = {
     "saber-vae": "saber_sim.models.saber:SaberVAE",
