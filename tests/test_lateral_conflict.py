@@ -1,4 +1,4 @@
-"""The lateral-conflict score on real rollouts: a pusher's own motion towards the car level with it, not its victim's."""
+"""Lateral conflict on real rollouts: a pusher's own motion towards the car level with it, not its partner's."""
 
 from __future__ import annotations
 
@@ -22,7 +22,7 @@ def pushing():
     preset = customise(
         get_preset("tiny"),
         train_episodes=6,
-        val_episodes=2,
+        val_episodes=6,
         test_normal_episodes=1,
         test_per_class=3,
         behaviours=("pushing_aside",),
@@ -82,3 +82,16 @@ def test_lateral_conflict_needs_cars_level_in_the_next_lane(pushing):
     alone = tables["train"][tables["train"]["vehicle_id"] == tables["train"]["vehicle_id"].iloc[0]]
     with pytest.raises(UserError, match="no normal training step has a car level with it"):
         new_detector("lateral-conflict").fit(frame_tensors(alone, preset.dt))
+    train = frame_tensors(tables["train"], preset.dt)
+    with pytest.raises(UserError, match="lateral-conflict scores no normal validation step above 0"):
+        new_detector("lateral-conflict+cvm").fit(train, frame_tensors(alone, preset.dt))
+
+
+def test_an_ensemble_scales_lateral_conflict_on_the_steps_it_scores(pushing):
+    preset, tables = pushing
+    train, val = (frame_tensors(tables[k], preset.dt) for k in ("train", "val"))
+    ensemble = new_detector("lateral-conflict+cvm").fit(train, val)
+    scores = ensemble.members[0].causal_vehicle_scores(val)
+    scores = scores[np.isfinite(scores)]
+    assert (scores == 0).mean() > 0.5  # most steps have no car level with them
+    assert ensemble.scales[0] == pytest.approx(np.quantile(scores[scores > 0], 0.99))

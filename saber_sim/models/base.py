@@ -50,6 +50,9 @@ class Detector(ABC):
     name: ClassVar[str]
     #: whether it must be fitted on normal data before it scores (False: usable as built, like CVM)
     fitted: ClassVar[bool] = False
+    #: its score is 0 wherever it does not apply (a conflict score with nobody near): an ensemble scales it on the
+    #: steps it scores above 0, whose tail a few normal validation episodes sample, not on all its steps
+    sparse: ClassVar[bool] = False
     #: false-alarm rate on normal validation frames that sets ``threshold_``
     false_alarm_rate: float = 0.05
     #: [Hz] the env config its training data was simulated at, ``{"simulation_frequency", "policy_frequency"}``,

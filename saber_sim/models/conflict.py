@@ -16,7 +16,9 @@ beside a car, so its rate stays near 0 while one pushes aside, cuts in close or 
 neighbour.
 
 :class:`LateralConflict` scores a step by the rate over its :data:`QUANTILE` on normal training
-steps that have a neighbour level with them, averaged over the steps of the window up to it.
+steps that have a neighbour level with them, averaged over the steps of the window up to it. It
+is 0 on most steps (no car level, or none closed in on), so an ensemble takes its unit from the
+steps it scores above 0 (:attr:`~saber_sim.models.base.Detector.sparse`).
 """
 
 from __future__ import annotations
@@ -57,6 +59,7 @@ class LateralConflict(Detector):
 
     name = "lateral-conflict"
     fitted = True
+    sparse = True  # 0 wherever no car is level with the vehicle: most steps
 
     def __init__(self, window: int = WINDOW, radius: float = NEIGHBOUR_RADIUS, batch_size: int = 256) -> None:
         super().__init__(window, radius, batch_size)

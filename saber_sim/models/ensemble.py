@@ -4,7 +4,8 @@
 joined by ``+``). Fitting trains every member that needs it and is not fitted yet (members may
 be trained runs: ``train --members``) on the same normal frames (torch members with the given
 training settings), then sets each member's scale: the :data:`QUANTILE` of its causal
-per-vehicle scores on the normal validation frames (the scores the closed loop's alarms see).
+per-vehicle scores on the normal validation frames (the scores the closed loop's alarms see; of
+its scores above 0 for a ``sparse`` member).
 An ensemble step's error is the maximum over members of error / scale: one member's unusual
 error is enough.
 """
@@ -53,7 +54,12 @@ class Ensemble(Detector):
         scales = []
         for member in self.members:
             s = member.causal_vehicle_scores(normal)
-            s = s[np.isfinite(s)]
+            s = s[np.isfinite(s) & (s > 0)] if member.sparse else s[np.isfinite(s)]
+            if not len(s) and member.sparse:
+                raise UserError(
+                    f"{self.name}: {member.name} scores no normal validation step above 0, nothing to scale it on; "
+                    "give more validation episodes"
+                )
             if not len(s):
                 raise UserError(f"{self.name}: no scorable normal steps to scale {member.name}; give longer episodes")
             scales.append(max(float(np.quantile(s, QUANTILE)), 1e-9))
