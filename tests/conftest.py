@@ -36,19 +36,17 @@ def small_preset():
     )
 
 
+def severe_rollouts(behaviour: str, **counts: int):
+    """``(preset, tables)``: six normal training episodes of ``tiny`` and severe episodes of ``behaviour``,
+    generated; ``counts`` sets the other splits' episode counts."""
+    preset = customise(get_preset("tiny"), train_episodes=6, behaviours=(behaviour,), intensity=(0.9, 1.0), **counts)
+    return preset, generate_tables(preset, 0)
+
+
 @pytest.fixture(scope="session")
 def spreading_rollouts():
-    """``(preset, tables)``: a few normal episodes of ``tiny`` and severe right-spreading ones, generated."""
-    preset = customise(
-        get_preset("tiny"),
-        train_episodes=6,
-        val_episodes=2,
-        test_normal_episodes=2,
-        test_per_class=2,
-        behaviours=("right_spreading",),
-        intensity=(0.9, 1.0),
-    )
-    return preset, generate_tables(preset, 0)
+    """A few normal episodes and severe right-spreading ones."""
+    return severe_rollouts("right_spreading", val_episodes=2, test_normal_episodes=2, test_per_class=2)
 
 
 #: CLI flags that size a closed-loop run to seconds: a loose budget calibrated on a minute of driving

@@ -6,10 +6,9 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from conftest import severe_rollouts
 from live_scores import assert_live_scores_equal_offline
 
-from saber_sim.data.generator import generate_tables
-from saber_sim.data.presets import customise, get_preset
 from saber_sim.features import frame_tensors, gather, window_starts
 from saber_sim.models import load_detector, new_detector
 from saber_sim.models.conflict import lateral_rate
@@ -18,17 +17,8 @@ from saber_sim.util.errors import UserError
 
 @pytest.fixture(scope="module")
 def pushing():
-    """``(preset, tables)``: a few normal episodes of ``tiny`` and severe pushing-aside ones, generated."""
-    preset = customise(
-        get_preset("tiny"),
-        train_episodes=6,
-        val_episodes=6,
-        test_normal_episodes=1,
-        test_per_class=3,
-        behaviours=("pushing_aside",),
-        intensity=(0.9, 1.0),
-    )
-    return preset, generate_tables(preset, 0)
+    """A few normal episodes and severe pushing-aside ones."""
+    return severe_rollouts("pushing_aside", val_episodes=6, test_normal_episodes=1, test_per_class=3)
 
 
 def _rates(table, dt):
