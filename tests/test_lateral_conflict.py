@@ -42,15 +42,16 @@ def test_a_pusher_closes_in_on_its_partner_where_normal_drivers_do_not(pushing):
     assert np.quantile(rate[label == 1], 0.9) > 3 * normal_top  # the squeeze: its own motion towards the partner
 
 
-def test_the_car_pushed_aside_scores_nothing_for_moving_away(pushing):
+def test_only_a_vehicles_own_motion_towards_its_neighbour_counts(pushing):
     preset, tables = pushing
     frames = frame_tensors(tables["test"], preset.dt)
-    batch = gather(frames, window_starts(frames, 15), 15, 45.0)
+    starts = window_starts(frames, 15)
+    batch = gather(frames, starts, 15, 45.0)
     away = batch.X.copy()
     away[..., 1] *= -1.0  # every car's sideways motion mirrored: the pushers now move away from their partners
     mirrored, _ = lateral_rate(replace(batch, X=away))
     rate, _ = lateral_rate(batch)
-    labels = frames.label[window_starts(frames, 15)[:, None] + np.arange(15)]
+    labels = frames.label[starts[:, None] + np.arange(15)]
     pushers = batch.vehicle_mask[:, None, :] & (labels == 1)
     assert rate[pushers].max() > 10 * mirrored[pushers].max()
 

@@ -30,7 +30,7 @@ ENSEMBLE = "saber-vae+lane-residual+cvm"
 FORECASTER = "multi-horizon+cvm"
 CONFLICT = "multi-horizon+lateral-conflict+cvm"  #: the detector that detects most at 1 false alarm per hour
 MODELS = ("saber-vae", "saber-ae", ENSEMBLE, FORECASTER, CONFLICT)
-UNTRAINED = (FORECASTER, CONFLICT)  # fitted statistics, no network: their fitting draws nothing at random
+STATISTICAL = (FORECASTER, CONFLICT)  # fitted statistics, no network: their fitting draws nothing at random
 TRAINED = [run for run in RUNS if run.name.startswith(("saber-vae-", "saber-ae-"))]  # the runs that train a network
 
 
@@ -64,7 +64,7 @@ def test_the_shipped_ensembles_network_is_the_shipped_saber_vae_of_its_seed(seed
     assert mine.keys() == shipped.keys() and all(torch.equal(mine[k], shipped[k]) for k in mine)
 
 
-@pytest.mark.parametrize("model", UNTRAINED)
+@pytest.mark.parametrize("model", STATISTICAL)
 def test_a_statistical_ensembles_seeds_are_one_model_as_its_fitting_draws_nothing_at_random(model):
     from saber_sim.online.alarms import fingerprint
 
@@ -142,7 +142,7 @@ ALARMS = sorted(PRETRAINED.glob("*/alarm.json"))
 
 
 def test_the_alarm_rules_ship_beside_their_runs():
-    every_seed = [f"{model}-seed{s}" for model in (ENSEMBLE, *UNTRAINED) for s in range(5)]
+    every_seed = [f"{model}-seed{s}" for model in (ENSEMBLE, *STATISTICAL) for s in range(5)]
     assert sorted(p.parent.name for p in ALARMS) == sorted(["saber-ae-seed0", "saber-vae-seed0", *every_seed])
 
 
@@ -161,7 +161,7 @@ def test_a_shipped_alarm_rule_fits_its_run_and_raises_alarms_in_the_wrapper(path
     rule.check_for(detector, preset.id)  # raises for any other run or preset
     assert rule.false_alarms_per_hour == 1.0 and rule.calibration["hours"] >= 10.0
     assert set(rule.references) == set(REGIMES)
-    if path.parent.name.startswith(UNTRAINED):  # the statistical ensembles' rules hold their spike limit
+    if path.parent.name.startswith(STATISTICAL):  # the statistical ensembles' rules hold their spike limit
         assert rule.spike is not None and rule.calibration["spike_share"] == 0.25
     env = AnomalyScoreWrapper(
         gym.make("saber/DividedHighway-v0", config={"ego": "agent", "background_vehicles": 4}),
