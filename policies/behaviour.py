@@ -184,6 +184,9 @@ class Behaviour:
     latest_onset: ClassVar[float | None] = None
     #: where a closed-loop ego starts to be endangered (default: 25-40 m behind the acting vehicle in its lane)
     ego: ClassVar[EgoPlacement] = EgoPlacement()
+    #: whether the behaviour drives backwards on purpose: its commands may take the speed below 0 even where
+    #: the drivers' ``behaviour_min_speed`` stops other behaviours' braking at a standstill
+    reverses: ClassVar[bool] = False
 
     def __init__(self, intensity: float, onset: float, duration: float, rng: np.random.Generator) -> None:
         if not 0.0 <= intensity <= 1.0:

@@ -86,12 +86,13 @@ _NON_NEGATIVE = (
 _PARTS = {
     "lateral_speed_limit": (),
     "min_speed": (),
+    "behaviour_min_speed": (),
     "first_decision": (),
     "lane_change_duration": ("lane_change_duration_log_std", "lane_change_duration_range"),
     "slowdown_interval": ("slowdown_speed", "slowdown_hold", "slowdown_rate"),
 }
 #: switch fields that may be 0 (the others must be > 0)
-_ZERO_ALLOWED = ("min_speed",)
+_ZERO_ALLOWED = ("min_speed", "behaviour_min_speed")
 #: how each field is set on the command line, for error messages
 _OPTIONS = {
     "lateral_speed_limit": "--lateral-speed-limit",
@@ -130,6 +131,10 @@ class DriverDistribution:
     #: [m/s] the lowest speed a driver's braking reaches (0: it stops at a standstill); None: highway-env's
     #: kinematics, in which a car braking hard behind a stopped one rolls backwards
     min_speed: float | None = None
+    #: [m/s] the lowest speed an anomaly behaviour's commands reach (0: its braking ends at a standstill) unless
+    #: the behaviour reverses on purpose (``Behaviour.reverses``); None: unbounded, so a behaviour's gap controller
+    #: behind a braking car rolls its own car backwards
+    behaviour_min_speed: float | None = None
     #: [s] human lane change: median duration of the whole manoeuvre (start of the lateral movement to
     #: settled in the new lane), drawn per lane change from a log-normal truncated to the range; the
     #: lateral offset follows a minimum-jerk path (peak lateral speed 1.875 lane widths over the duration);
@@ -191,6 +196,7 @@ class DriverDistribution:
             lateral_fluctuation_tau=self.lateral_fluctuation_tau,
             lateral_speed_limit=self.lateral_speed_limit,
             min_speed=self.min_speed,
+            behaviour_min_speed=self.behaviour_min_speed,
             first_decision=self.first_decision,
             lane_change=None
             if self.lane_change_duration is None
@@ -239,6 +245,7 @@ class DriverParams:
     lateral_fluctuation_tau: float
     lateral_speed_limit: float | None = None
     min_speed: float | None = None  # [m/s]
+    behaviour_min_speed: float | None = None  # [m/s]
     first_decision: float | None = None  # [s]
     #: human lane change: (median [s], log std [], low [s], high [s]) of its duration; None: highway-env's
     lane_change: tuple[float, float, float, float] | None = None
@@ -435,11 +442,19 @@ class NormalDriver(IDMVehicle):
                 return
         was = self.speed
         super().step(dt)
-        if self.params.min_speed is not None and not self._commanded and self.speed < self.params.min_speed:
-            # the driver's own braking ends at a standstill, and stops a car a behaviour left rolling backwards
-            self.speed = min(self.params.min_speed, max(self.speed, was + abs(self.action["acceleration"]) * dt))
+        floor = self._speed_floor()
+        if floor is not None and self.speed < floor:
+            # braking ends at a standstill, and a car left rolling backwards is stopped
+            self.speed = min(floor, max(self.speed, was + abs(self.action["acceleration"]) * dt))
         if self.acting:
             self._check_state("control")
+
+    def _speed_floor(self) -> float | None:
+        """[m/s] the lowest speed this step may end at: the driver's own, or its behaviour's while that commands;
+        None: unbounded."""
+        if not self._commanded:
+            return self.params.min_speed
+        return None if self.behaviour.reverses else self.params.behaviour_min_speed
 
     def _check_state(self, hook: str) -> None:
         """A :class:`BehaviourError` if the acting behaviour left this vehicle's state non-finite."""

@@ -115,6 +115,7 @@ class Reversing(Anomaly):
     ego = EgoPlacement(ahead=(-30.0, -20.0), layouts=KEEPS_LANE)  # as sudden braking
     duration_range = (8.0, 14.0)  # [s] stopped after 3-6 s, then reversing
     until_end = True
+    reverses = True
     REVERSE_GAIN = 0.1  # [rad/m] heading correction per metre of lateral error
     MAX_CORRECTION = 0.1  # [rad] bound of that correction
 

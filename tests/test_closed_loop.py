@@ -367,7 +367,7 @@ def test_the_report_holds_every_figure(tiny_reports):
             safety = c["reactive"][warning]
             assert {"collision_rate", "min_ttc", "ttc_below_1", "ttc_below_1_5"} <= set(safety)
             assert 0.0 <= safety["collision_rate"] <= 1.0
-    assert "avoided_share" in report and report["alarm"]["calibration"]["preset"] == "tiny-v3"
+    assert "avoided_share" in report and report["alarm"]["calibration"]["preset"] == "tiny-v4"
     starts = {}
     for e in report["episodes"]:
         starts.setdefault(e["episode"], set()).add(e["env_seed"])
@@ -385,7 +385,7 @@ def test_bad_closed_loop_inputs_are_clear_errors():
             closed_loop_eval(CVM(), preset, **{**kw, "false_alarms_per_hour": bad})
     with pytest.raises(ValueError, match="needs at least 3 h of calibration driving"):
         closed_loop_eval(CVM(), preset, **{**kw, "false_alarms_per_hour": 1.0})
-    foreign = AlarmRule(0.1, 1.0, 1.0, {"fingerprint": "0" * 64, "detector": "saber-vae", "preset": "tiny-v3"})
+    foreign = AlarmRule(0.1, 1.0, 1.0, {"fingerprint": "0" * 64, "detector": "saber-vae", "preset": "tiny-v4"})
     with pytest.raises(ValueError, match="calibrate one for this detector"):
         closed_loop_eval(CVM(), preset, **kw, alarm=foreign)
 

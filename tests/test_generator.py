@@ -36,7 +36,7 @@ def test_same_seed_is_byte_identical_and_workers_match_serial(tmp_path, small_pr
 def test_tiny_dataset_schema_splits_and_meta(tiny_dataset):
     tables = read_dataset(tiny_dataset)
     meta = json.loads((tiny_dataset / "meta.json").read_text())
-    assert meta["preset"] == "tiny-v3" and meta["seed"] == 0 and "timestamp" not in json.dumps(meta)
+    assert meta["preset"] == "tiny-v4" and meta["seed"] == 0 and "timestamp" not in json.dumps(meta)
     assert set(meta["files"]) == {"train.parquet", "val.parquet", "test.parquet"}
     for _split, df in tables.items():
         assert list(df.columns)[: len(COLUMNS)] == list(COLUMNS)
@@ -188,9 +188,9 @@ def test_maad100x_is_maad_times_100_and_scale_keeps_the_class_balance():
 
     from saber_sim.data.generator import episode_tasks
 
-    assert get_preset("maad100x").id == "maad100x-v3"
+    assert get_preset("maad100x").id == "maad100x-v4"
     assert replace(scaled(get_preset("maad"), 100), name="maad100x") == get_preset("maad100x")
-    assert replace(scaled(get_preset("maad"), 4), name="maad4x", version=4) == get_preset("maad4x")
+    assert replace(scaled(get_preset("maad"), 4), name="maad4x", version=5) == get_preset("maad4x")
     tiny, tiny3 = get_preset("tiny"), scaled(get_preset("tiny"), 3)
     base = Counter((t.split, t.behaviour) for t in episode_tasks(tiny, 0))
     assert Counter((t.split, t.behaviour) for t in episode_tasks(tiny3, 0)) == {k: 3 * v for k, v in base.items()}

@@ -38,11 +38,11 @@ def realism():
     del sys.modules[spec.name]
 
 
-def test_every_family_with_normal_drivers_resolves_to_a_v3_preset_and_v2_stays():
+def test_every_family_has_a_v3_preset_of_human_drivers_and_v2_stays():
     assert {p.id for p in V3} == {"maad-v3", "tiny-v3", "traffic-v3", "maad4x-v4", "maad100x-v3"}
-    assert all(LATEST[p.name] == p.id for p in V3)
+    assert {p.name for p in V3} == set(LATEST)
     assert {"maad-v2", "tiny-v2", "traffic-v2", "maad4x-v2", "maad4x-v3", "maad100x-v2"} <= set(PRESETS)
-    v2 = [p for p in PRESETS.values() if p not in V3]
+    v2 = [p for p in PRESETS.values() if p.drivers.behaviour_min_speed is None and p not in V3]
     assert all(p.drivers == DriverDistribution() and not p.class_duration_scale for p in v2)
     assert get_preset("maad4x-v4") == replace(get_preset("maad-v3"), name="maad4x", version=4, **_times(4))
     assert get_preset("maad100x-v3") == replace(get_preset("maad-v3"), name="maad100x", **_times(100))

@@ -46,7 +46,7 @@ def test_shipped_run_loads_as_a_finished_fast_recipe_run_of_the_frozen_preset(ru
     path, ckpt = load_finished_run(run)
     configs = [m["config"] for m in ckpt["config"]["members"]] if "members" in ckpt["config"] else [ckpt["config"]]
     assert ckpt["complete"] and all(c["train"]["recipe"] == "fast" for c in configs if "train" in c)
-    assert ckpt["dataset"]["preset"] == "maad-v3" and ckpt["dataset"]["seed"] == 0
+    assert ckpt["dataset"]["preset"] == "maad-v4" and ckpt["dataset"]["seed"] == 0
     assert ckpt["dataset"]["content_hash"] == REPORT["dataset"]["content_hash"]
     assert path.stat().st_size < 1_000_000
     detector_from_checkpoint(ckpt)
@@ -76,7 +76,7 @@ def test_a_statistical_ensembles_seeds_are_one_model_as_its_fitting_draws_nothin
 def maad(tmp_path_factory) -> Path:
     """The frozen preset the shipped runs were trained on, regenerated (deterministic)."""
     out = tmp_path_factory.mktemp("data") / "maad"
-    generate(get_preset("maad-v3"), seed=0, out=out, progress=False)
+    generate(get_preset("maad-v4"), seed=0, out=out, progress=False)
     return out
 
 

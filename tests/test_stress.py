@@ -482,7 +482,7 @@ def test_stress_cli_on_a_saber_vae_reports_the_papers_metrics(vae_run, tmp_path,
         assert title in printed
     report = json.loads((out / "metrics.json").read_text())
     assert [g["group"] for g in report["per_intensity"]] == ["severe"]  # intensities drawn from [0.9, 1]
-    assert report["trained_on"]["preset"] == "tiny-v3" and report["generation"]["config"]["name"] == "tiny+custom"
+    assert report["trained_on"]["preset"] == "tiny-v4" and report["generation"]["config"]["name"] == "tiny+custom"
     scores = pd.read_parquet(out / "scores.parquet")
     assert report["metrics"]["auroc"] == pytest.approx(_recomputed_auroc(scores))
     assert scores.loc[scores["label"] == 1, "intensity"].between(0.9, 1.0).all()

@@ -21,6 +21,13 @@ braking that ends at a standstill). ``maad-v3`` also scales each anomaly class's
 calibrated with CVM against MAAD's per-class figures (:data:`CLASS_DURATION_SCALE_V3`) and has 80
 normal test episodes, so that normal frames stay ~85 % of its test split; ``maad4x-v4`` and
 ``maad100x-v3`` are it times 4 and 100, ``tiny-v3`` and ``traffic-v3`` their v2 with the v3 drivers.
+
+Version 4 (``maad-v4``, ``tiny-v4``, ``traffic-v4``, ``maad4x-v5``, ``maad100x-v4``): an anomaly behaviour's
+braking ends at a standstill as a driver's does (:data:`STOPPING_DRIVERS`), unless the behaviour reverses on
+purpose. In version 3 a pushing-aside car's gap controller, level with a partner that brakes hard, rolled
+its car backwards at up to several m/s in every pushing-aside episode, and into the braking partner.
+Nothing else changes: normal episodes, the other classes' episodes, and therefore the training and
+validation splits, are those of version 3 byte for byte.
 """
 
 from __future__ import annotations
@@ -186,6 +193,9 @@ HUMAN_DRIVERS = DriverDistribution(
     min_speed=0.0,
 )
 
+#: version 4: the drivers of version 3, whose anomaly behaviours' braking ends at a standstill too
+STOPPING_DRIVERS = replace(HUMAN_DRIVERS, behaviour_min_speed=0.0)
+
 _V2 = {
     p.name: p
     for p in (
@@ -263,6 +273,7 @@ MAAD_V3 = replace(
     drivers=HUMAN_DRIVERS,
     class_duration_scale=CLASS_DURATION_SCALE_V3,
 )
+MAAD_V4 = replace(MAAD_V3, version=4, drivers=STOPPING_DRIVERS)
 PRESETS: dict[str, Preset] = {
     p.id: p
     for p in (
@@ -274,6 +285,11 @@ PRESETS: dict[str, Preset] = {
         replace(_V2["traffic"], version=3, drivers=HUMAN_DRIVERS),
         replace(MAAD_V3, name="maad4x", version=4, **_times(MAAD_V3, 4)),
         replace(MAAD_V3, name="maad100x", **_times(MAAD_V3, 100)),
+        MAAD_V4,
+        replace(_V2["tiny"], version=4, drivers=STOPPING_DRIVERS),
+        replace(_V2["traffic"], version=4, drivers=STOPPING_DRIVERS),
+        replace(MAAD_V4, name="maad4x", version=5, **_times(MAAD_V4, 4)),
+        replace(MAAD_V4, name="maad100x", **_times(MAAD_V4, 100)),
     )
 }
 

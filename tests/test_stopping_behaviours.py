@@ -1,0 +1,74 @@
+"""Anomaly behaviours whose braking ends at a standstill (the v4 presets): a pusher no longer reverses, a
+behaviour that reverses on purpose still does, and nothing else the v3 presets generate changes."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import pytest
+
+from policies.driver import DriverDistribution
+from saber_sim.data.generator import generate_tables
+from saber_sim.data.presets import LATEST, PRESETS, STOPPING_DRIVERS, customise, get_preset, preset_from_config
+
+#: each version-4 preset and the version-3 preset it amends
+AMENDS = {
+    "maad-v4": "maad-v3",
+    "tiny-v4": "tiny-v3",
+    "traffic-v4": "traffic-v3",
+    "maad4x-v5": "maad4x-v4",
+    "maad100x-v4": "maad100x-v3",
+}
+
+
+def test_every_family_resolves_to_its_v3_preset_with_stopping_behaviours():
+    v4 = {p.id for p in PRESETS.values() if p.drivers == STOPPING_DRIVERS}
+    assert v4 == set(AMENDS) and set(LATEST.values()) == v4
+    for new, old in AMENDS.items():
+        amended = replace(get_preset(old), version=get_preset(new).version, drivers=STOPPING_DRIVERS)
+        assert get_preset(new) == amended
+
+
+def test_the_v3_configs_leave_the_new_part_out_and_the_v4_configs_round_trip():
+    assert "behaviour_min_speed" not in get_preset("maad-v3").to_dict()["drivers"]
+    v4 = get_preset("maad-v4")
+    assert v4.to_dict()["drivers"]["behaviour_min_speed"] == 0.0
+    assert preset_from_config(v4.to_dict()) == v4
+
+
+def test_a_negative_behaviour_min_speed_is_refused_by_name():
+    with pytest.raises(ValueError, match="behaviour_min_speed must be a finite number >= 0"):
+        DriverDistribution(behaviour_min_speed=-1.0)
+
+
+@pytest.fixture(scope="module")
+def v3_and_v4_tables():
+    """One normal training episode and a pushing-aside and a tailgating test episode, generated under v3 and v4."""
+    small = customise(
+        get_preset("maad-v3"),
+        train_episodes=1,
+        val_episodes=0,
+        test_normal_episodes=0,
+        test_per_class=1,
+        behaviours=("pushing_aside", "tailgating"),
+    )
+    return [generate_tables(p, 0, workers=1, progress=False) for p in (small, replace(small, drivers=STOPPING_DRIVERS))]
+
+
+def test_the_pusher_stops_at_a_standstill_where_v3_reversed_it(v3_and_v4_tables):
+    v3, v4 = (tables["test"] for tables in v3_and_v4_tables)
+    pushers = [t[t["behavior"] == "pushing_aside"] for t in (v3, v4)]
+    assert pushers[0]["speed"].min() < -1.0  # v3: rolled backwards at more than 1 m/s
+    assert pushers[1]["speed"].min() == pytest.approx(0.0, abs=1e-9)  # v4: braked to a standstill, no further
+
+
+def test_nothing_but_the_pushing_aside_episode_changes(v3_and_v4_tables):
+    (v3, v4) = v3_and_v4_tables
+    assert v3["train"].equals(v4["train"]) and v3["val"].equals(v4["val"])
+    tailgating = [t["test"][t["test"]["episode_id"] == _episode(t["test"], "tailgating")] for t in (v3, v4)]
+    assert tailgating[0].reset_index(drop=True).equals(tailgating[1].reset_index(drop=True))
+
+
+def _episode(test, behaviour: str) -> int:
+    (episode,) = set(test.loc[test["behavior"] == behaviour, "episode_id"])
+    return episode
