@@ -194,7 +194,7 @@ def test_maad100x_is_maad_times_100_and_scale_keeps_the_class_balance():
     tiny, tiny3 = get_preset("tiny"), scaled(get_preset("tiny"), 3)
     base = Counter((t.split, t.behaviour) for t in episode_tasks(tiny, 0))
     assert Counter((t.split, t.behaviour) for t in episode_tasks(tiny3, 0)) == {k: 3 * v for k, v in base.items()}
-    assert tiny3.id == "tiny+x3-v3"
+    assert tiny3.id == "tiny+x3-v4"
 
 
 def test_cli_scale_multiplies_the_preset_before_explicit_counts(tmp_path, capsys):
