@@ -10,6 +10,7 @@ import pytest
 from policies.driver import DriverDistribution
 from saber_sim.data.generator import generate_tables
 from saber_sim.data.presets import LATEST, PRESETS, STOPPING_DRIVERS, customise, get_preset, preset_from_config
+from saber_sim.offline.stress import load_behaviour
 
 #: each version-4 preset and the version-3 preset it amends
 AMENDS = {
@@ -67,6 +68,25 @@ def test_nothing_but_the_pushing_aside_episode_changes(v3_and_v4_tables):
     assert v3["train"].equals(v4["train"]) and v3["val"].equals(v4["val"])
     tailgating = [t["test"][t["test"]["episode_id"] == _episode(t["test"], "tailgating")] for t in (v3, v4)]
     assert tailgating[0].reset_index(drop=True).equals(tailgating[1].reset_index(drop=True))
+
+
+def test_a_behaviour_that_reverses_on_purpose_still_reverses():
+    cls = load_behaviour("policies.extra_anomalies:Reversing")
+    preset = customise(
+        get_preset("tiny-v4"),
+        train_episodes=0,
+        val_episodes=0,
+        test_normal_episodes=0,
+        test_per_class=1,
+        behaviours=(cls.name,),
+        intensity=(1.0, 1.0),
+        behaviour_duration=(10.0, 10.0),
+        duration_scale=1.0,
+        episode_duration=(14.0, 14.0),
+        onset=(2.0, 2.0),
+    )
+    test = generate_tables(preset, 0, workers=1, progress=False)["test"]
+    assert test.loc[test["behavior"] == cls.name, "speed"].min() < -1.0
 
 
 def _episode(test, behaviour: str) -> int:
