@@ -84,10 +84,10 @@ def test_every_dangerous_class_places_the_ego_by_a_time_to_conflict_or_a_distanc
 
 
 # -- real rollouts ----------------------------------------------------------------------------
-def _severe_drives(behaviour: str, episodes: int = 3) -> list[tuple[Drive, Drive | None]]:
+def _severe_drives(behaviour: str, episodes: int = 3, preset: str = "maad") -> list[tuple[Drive, Drive | None]]:
     """The first severe episodes of a class without background traffic: ``(unwarned, oracle)`` drives, the oracle
     driven where the unwarned ego was endangered (a collision or a TTC below 1 s)."""
-    setup = Setup(get_preset("maad"), (), background_vehicles=0)
+    setup = Setup(get_preset(preset), (), background_vehicles=0)
     ego = ReactiveEgo()
     env = DividedHighwayEnv(config=setup.env_config(ego))
     out = []
@@ -99,7 +99,9 @@ def _severe_drives(behaviour: str, episodes: int = 3) -> list[tuple[Drive, Drive
     return out
 
 
-@pytest.mark.parametrize("behaviour", ["right_spreading", "left_spreading", "skidding", "wrong_way", "staggering"])
+@pytest.mark.parametrize(
+    "behaviour", ["pushing_aside", "right_spreading", "left_spreading", "skidding", "wrong_way", "staggering"]
+)
 def test_a_dangerous_placement_endangers_the_unwarned_ego_and_the_oracle_avoids_the_collision(behaviour):
     drives = _severe_drives(behaviour)
     endangered = [(u, o) for u, o in drives if o is not None]
@@ -109,8 +111,14 @@ def test_a_dangerous_placement_endangers_the_unwarned_ego_and_the_oracle_avoids_
         assert not oracle.crashed and oracle.min_ttc > unwarned.min_ttc
 
 
-@pytest.mark.parametrize("behaviour", ["off_road", "pushing_aside"])
-def test_the_unavoidable_classes_still_endanger_the_unwarned_ego(behaviour):
-    """Leaving the road crosses the ego's lane within a second of onset, and a pusher aligns with its victim: the
-    oracle is not asserted to avoid them (measured by benchmarks/danger.py)."""
-    assert all(o is not None for _, o in _severe_drives(behaviour, episodes=2))
+def test_leaving_the_road_still_endangers_the_unwarned_ego():
+    """Leaving the road crosses the ego's lane within a second of onset: the oracle is not asserted to avoid it
+    (measured by benchmarks/danger.py)."""
+    assert all(o is not None for _, o in _severe_drives("off_road", episodes=2))
+
+
+def test_on_maad_v3_the_reversing_pusher_hits_the_oracle_warned_ego():
+    """The frozen v3 keeps the gap controller that brakes past a standstill: the ego that brakes to let the pusher
+    in is hit by the pusher rolling backwards."""
+    drives = _severe_drives("pushing_aside", preset="maad-v3")
+    assert all(o is not None and o.crashed for _, o in drives)
