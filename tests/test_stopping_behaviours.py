@@ -9,7 +9,15 @@ import pytest
 
 from policies.driver import DriverDistribution
 from saber_sim.data.generator import generate_tables
-from saber_sim.data.presets import LATEST, PRESETS, STOPPING_DRIVERS, customise, get_preset, preset_from_config
+from saber_sim.data.presets import (
+    HUMAN_DRIVERS,
+    LATEST,
+    PRESETS,
+    STOPPING_DRIVERS,
+    customise,
+    get_preset,
+    preset_from_config,
+)
 from saber_sim.offline.stress import load_behaviour
 
 #: each version-4 preset and the version-3 preset it amends
@@ -42,18 +50,22 @@ def test_a_negative_behaviour_min_speed_is_refused_by_name():
         DriverDistribution(behaviour_min_speed=-1.0)
 
 
+def _tables(preset: str, behaviours: tuple[str, ...], **fields) -> dict:
+    """Seed 0 of ``preset`` cut to one test episode of each of ``behaviours`` (``fields`` change the rest)."""
+    counts = {"train_episodes": 0, "val_episodes": 0, "test_normal_episodes": 0, "test_per_class": 1}
+    small = customise(get_preset(preset), behaviours=behaviours, **{**counts, **fields})
+    return generate_tables(small, 0, workers=1, progress=False)
+
+
 @pytest.fixture(scope="module")
 def v3_and_v4_tables():
-    """One normal training episode and a pushing-aside and a tailgating test episode, generated under v3 and v4."""
-    small = customise(
-        get_preset("maad-v3"),
-        train_episodes=1,
-        val_episodes=0,
-        test_normal_episodes=0,
-        test_per_class=1,
-        behaviours=("pushing_aside", "tailgating"),
-    )
-    return [generate_tables(p, 0, workers=1, progress=False) for p in (small, replace(small, drivers=STOPPING_DRIVERS))]
+    """A normal training and validation episode and two pushing-aside and two tailgating test episodes, generated
+    under v3 and v4."""
+    behaviours = ("pushing_aside", "tailgating")
+    return [
+        _tables("maad-v3", behaviours, train_episodes=1, val_episodes=1, test_per_class=2, drivers=drivers)
+        for drivers in (HUMAN_DRIVERS, STOPPING_DRIVERS)
+    ]
 
 
 def test_the_pusher_stops_at_a_standstill_where_v3_reversed_it(v3_and_v4_tables):
@@ -65,30 +77,24 @@ def test_the_pusher_stops_at_a_standstill_where_v3_reversed_it(v3_and_v4_tables)
 
 def test_nothing_but_the_pushing_aside_episode_changes(v3_and_v4_tables):
     (v3, v4) = v3_and_v4_tables
-    assert v3["train"].equals(v4["train"]) and v3["val"].equals(v4["val"])
-    tailgating = [t["test"][t["test"]["episode_id"] == _episode(t["test"], "tailgating")] for t in (v3, v4)]
-    assert tailgating[0].reset_index(drop=True).equals(tailgating[1].reset_index(drop=True))
+    assert not v3["val"].empty and v3["train"].equals(v4["train"]) and v3["val"].equals(v4["val"])
+    tailgating = [t["test"][t["test"]["episode_id"].isin(_episodes(t["test"], "tailgating"))] for t in (v3, v4)]
+    assert len(tailgating[0]) and tailgating[0].reset_index(drop=True).equals(tailgating[1].reset_index(drop=True))
 
 
 def test_a_behaviour_that_reverses_on_purpose_still_reverses():
     cls = load_behaviour("policies.extra_anomalies:Reversing")
-    preset = customise(
-        get_preset("tiny-v4"),
-        train_episodes=0,
-        val_episodes=0,
-        test_normal_episodes=0,
-        test_per_class=1,
-        behaviours=(cls.name,),
+    test = _tables(
+        "tiny-v4",
+        (cls.name,),
         intensity=(1.0, 1.0),
         behaviour_duration=(10.0, 10.0),
         duration_scale=1.0,
         episode_duration=(14.0, 14.0),
         onset=(2.0, 2.0),
-    )
-    test = generate_tables(preset, 0, workers=1, progress=False)["test"]
+    )["test"]
     assert test.loc[test["behavior"] == cls.name, "speed"].min() < -1.0
 
 
-def _episode(test, behaviour: str) -> int:
-    (episode,) = set(test.loc[test["behavior"] == behaviour, "episode_id"])
-    return episode
+def _episodes(test, behaviour: str) -> set[int]:
+    return set(test.loc[test["behavior"] == behaviour, "episode_id"])
