@@ -34,31 +34,40 @@ lane keeping with adaptive cruise control and overtaking, within an ACC's comfor
 The ego holds its lane otherwise (no keep-right move): it stays where the scene placed it.
 
 Reaction (:class:`ReactiveEgo`), to the nearest warned vehicle within ``react_range`` [m] along
-the lane, with the full authority of :data:`ACCELERATION_RANGE` and no overtaking. The vehicle is
+the lane, with the full authority of :data:`ACCELERATION_RANGE` and no overtaking. A lane it moves
+to must be *clear* (:meth:`ReactiveEgo.lane_clear`), a stricter test than normal driving's free
+lane: no body overlapping the lane at a bumper gap below ``lane_change_gap`` [m] (a car straddling
+the line counts in both lanes), no vehicle in it closing in on the ego, from behind or ahead, so
+fast that braking at ``comfort_brake`` would not stop the closing before the bodies meet, and the
+threat's body reaching into it neither in ``horizon`` nor when the ego draws level with it. The vehicle is
 a *threat* when its body, projected at its lateral closing speed for ``horizon`` [s], comes within
 ``reach`` [m] of the ego's sideways (:func:`relative`); a warned vehicle that is no threat leaves
 normal driving unchanged but for the overtaking. The reaction to a threat follows its geometry:
 
-1. oncoming (heading against the ego, closing): **move away** to the free lane of the ego's
+1. oncoming (heading against the ego, closing): **move away** to the clear lane of the ego's
    carriageway furthest, by at least ``LATERAL_MARGIN`` [m], from where the threat will be
    sideways when they meet; if the lane the ego is in or heads for still meets it, **brake to a
    stop**;
 2. ahead (lengthwise clear, in front): **hold back**: follow it with ``react_headway`` [s],
    whatever lane it is in, never passing it, braking as hard as needed to stay ``MIN_GAP`` [m]
    behind it (``closing^2 / (2 (gap - MIN_GAP))``); while closing in on it, also **move away** to
-   a free lane as in rule 1, from where it will be in ``horizon`` (a car crossing the ego's lane
+   a clear lane as in rule 1, from where it will be in ``horizon`` (a car crossing the ego's lane
    in front of it is passed behind);
-3. beside (overlapping lengthwise): **move away** to a free lane of the ego's carriageway on the
-   far side of it; where there is none, get clear lengthwise by braking at full authority: a
-   warned vehicle beside can be across the line within a second, and no car chasing the ego
-   (a pusher aligning with it) brakes harder, while one accelerating away is let go;
+3. beside (overlapping lengthwise): **move away** to a clear lane of the ego's carriageway on the
+   far side of it; where there is none, **get clear lengthwise** the quicker way, ahead at the
+   full acceleration of :data:`ACCELERATION_RANGE` or behind at its full braking: a warned vehicle
+   beside can be across the line within a second. Ahead is timed at the current passing speed (a
+   car chasing the ego, a pusher aligning with it, may match its acceleration), behind at full
+   braking from it (:func:`clearing_time`; none brakes harder than the ego does): an ego passing
+   a slower car drives on past it, one level with a car drops behind;
 4. behind (lengthwise clear, in the back): **let pass**: a threat closing in in the ego's lane
-   moves the ego away to a free neighbour lane (as in rule 1), once per threat (one that follows
+   moves the ego away to a clear neighbour lane (as in rule 1), once per threat (one that follows
    it there is not run from again); else normal driving.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Collection, Mapping
 from dataclasses import dataclass
 from typing import Any, ClassVar
@@ -94,6 +103,21 @@ def in_lane(lane, position: np.ndarray) -> bool:
     """Whether a centre ``position`` [m] lies within half a lane width of ``lane``'s centre line."""
     s, r = lane.local_coordinates(position)
     return abs(r) < lane.width_at(s) / 2
+
+
+def overlaps_lane(lane, vehicle, at: np.ndarray | None = None) -> bool:
+    """Whether ``vehicle``'s body (or its body moved to ``at`` [m]) reaches into ``lane`` sideways, its centre within
+    half a lane and half a body width of the lane's centre line: a car straddling a line is in both lanes."""
+    s, r = lane.local_coordinates(vehicle.position if at is None else at)
+    return abs(r) < (lane.width_at(s) + vehicle.WIDTH) / 2
+
+
+def clearing_time(distance: float, speed: float, acceleration: float) -> float:
+    """[s] until a relative displacement of ``distance`` [m] is covered from relative ``speed`` [m/s] at constant
+    ``acceleration`` [m/s2] > 0 (0 where it already is)."""
+    if distance <= 0:
+        return 0.0
+    return (-speed + math.sqrt(speed**2 + 2 * acceleration * distance)) / acceleration
 
 
 def _along(lane, vehicle) -> tuple[float, float]:
@@ -365,7 +389,7 @@ class ReactiveEgo(PassiveEgo):
         if rel.oncoming and rel.closing > 0:
             return self.avoid_oncoming(env, threat, rel)
         if rel.gap <= 0:
-            return self.get_clear(env, threat)
+            return self.get_clear(env, threat, rel)
         if rel.ahead > 0:
             return self.hold_back(env, threat, rel)
         return self.let_pass(env, threat, rel)
@@ -411,13 +435,20 @@ class ReactiveEgo(PassiveEgo):
         acc = min(acc, -(rel.closing**2) / (2 * max(rel.gap - MIN_GAP, 0.1)))
         return self.command(env, acc, None if self.changing_lane(env) else self.away_lane(env, threat, self.horizon))
 
-    def get_clear(self, env, threat) -> np.ndarray:
-        """Rule 3: move away from a threat beside the ego, or drop behind it."""
+    def get_clear(self, env, threat, rel: Relative) -> np.ndarray:
+        """Rule 3: move away from a threat beside the ego, or get clear of it lengthwise the quicker way."""
         if not self.changing_lane(env):
             away = self.away_lane(env, threat, self.horizon)
             if away is not None:
                 return self.drive_on(env, away)
-        return self.command(env, ACCELERATION_RANGE[0])
+        ego = env.vehicle
+        brake, accelerate = ACCELERATION_RANGE
+        passing = _along(ego.lane, ego)[1] - rel.speed  # [m/s] the ego's speed along the lane over the threat's
+        clear_at = abs(rel.ahead) - rel.gap  # [m] the centre distance at which the bodies are clear lengthwise
+        # a threat may match the ego's acceleration (a pusher aligning with it), but none brakes harder than it does
+        ahead = (clear_at + rel.ahead) / passing if passing > 0 else math.inf
+        behind = clearing_time(clear_at - rel.ahead, -passing, -brake)
+        return self.command(env, accelerate if ahead < behind else brake)
 
     def let_pass(self, env, threat, rel: Relative) -> np.ndarray:
         """Rule 4: make way for a threat behind: out of its way, once, if it closes in in the ego's lane; else drive
@@ -430,16 +461,39 @@ class ReactiveEgo(PassiveEgo):
         return self.cruise(env, overtake=False)
 
     def away_lane(self, env, threat, t: float) -> tuple | None:
-        """The free neighbour lane furthest sideways from where ``threat`` will be in ``t`` [s], if it gains at least
+        """The clear neighbour lane furthest sideways from where ``threat`` will be in ``t`` [s], if it gains at least
         ``LATERAL_MARGIN`` [m] on the current lane; else None."""
         best, best_gap = None, relative(env.vehicle.lane, env.vehicle, threat).side_gap_in(t) + LATERAL_MARGIN
         for lane_index in self.neighbour_lanes(env):
-            if lane_index is None or not self.lane_free(env, lane_index):
+            if lane_index is None or not self.lane_clear(env, lane_index, threat, t):
                 continue
             gap = self.side_gap_on(env, lane_index, threat, t)
             if gap >= best_gap:
                 best, best_gap = lane_index, gap
         return best
+
+    def lane_clear(self, env, lane_index: tuple, threat, t: float) -> bool:
+        """Whether the ego may move to ``lane_index`` away from ``threat``: no other vehicle whose body overlaps the
+        lane is at a bumper gap below ``lane_change_gap`` [m] along it, or closes in on the ego faster than braking at
+        ``comfort_brake`` stops before the bodies meet; and the threat's body, moved on at its current velocity,
+        reaches into it neither in ``t`` [s] nor when the ego draws level with it (now, beside the ego): a car
+        ahead that leaves the lane before the ego gets there is passed behind."""
+        ego = env.vehicle
+        lane = env.road.network.get_lane(lane_index)
+        rel = relative(ego.lane, ego, threat)
+        level = 0.0 if rel.gap <= 0 else (rel.gap / rel.closing if rel.closing > 0 else t)  # [s]
+        if any(overlaps_lane(lane, threat, threat.position + threat.velocity * dt) for dt in (t, min(level, t))):
+            return False
+        s_ego, v_ego = _along(lane, ego)
+        for v in env.road.vehicles:
+            if v is ego or v is threat or not overlaps_lane(lane, v):
+                continue
+            s, v_s = _along(lane, v)
+            gap = abs(s - s_ego) - (ego.LENGTH + v.LENGTH) / 2
+            closing = (v_s - v_ego) if s < s_ego else (v_ego - v_s)
+            if gap < self.lane_change_gap or (closing > 0 and closing**2 > 2 * self.comfort_brake * gap):
+                return False
+        return True
 
     @staticmethod
     def side_gap_on(env, lane_index: tuple, threat, t: float) -> float:

@@ -12,8 +12,8 @@ from envs.placement import subject_spot
 from envs.road import EASTBOUND, RoadGeometry, build_network
 from policies.behaviour import DEFAULT_AHEAD, EgoPlacement, get_behaviour
 from policies.driver import DriverDistribution
-from policies.ego import ReactiveEgo
-from saber_sim.data.presets import get_preset
+from policies.ego import ReactiveEgo, clearing_time, in_lane, overlaps_lane
+from saber_sim.data.presets import MAAD_CLASSES, get_preset
 from saber_sim.online.closed_loop.drive import Drive, Setup, drive
 from saber_sim.online.closed_loop.episodes import plan
 from saber_sim.online.closed_loop.warnings import Oracle, Unwarned
@@ -122,3 +122,77 @@ def test_on_maad_v3_the_reversing_pusher_hits_the_oracle_warned_ego():
     in is hit by the pusher rolling backwards."""
     drives = _severe_drives("pushing_aside", preset="maad-v3")
     assert all(o is not None and o.crashed for _, o in drives)
+
+
+# -- warnings that must not hurt ----------------------------------------------------------------
+class _LateOracle(Oracle):
+    """The oracle's warning ``delay`` [s] after onset: an alarm that comes that late."""
+
+    def __init__(self, delay: float) -> None:
+        self.delay = delay
+
+    def update(self, env, t: int):
+        warned, scores = super().update(env, t)
+        return (warned if env.time >= env.scene["onset"] + self.delay - 1e-9 else frozenset()), scores
+
+
+def _closed_loop_episode(seed: int, key: str):
+    """One episode of the closed loop's plan (every MAAD class, 20 episodes each) and an env to drive it."""
+    preset = get_preset("maad")
+    episode = next(e for e in plan(preset, list(MAAD_CLASSES), 20, 0.0, seed, "anomaly") if e.key == key)
+    return DividedHighwayEnv(config=Setup(preset, ()).env_config(ReactiveEgo())), episode
+
+
+@pytest.mark.parametrize(
+    ("key", "delay"),
+    [("anomaly-42", 0.0), ("anomaly-49", 0.2), ("anomaly-60", 1.0)],
+    ids=["right-at-onset", "right-0.2s-late", "left-1s-late"],
+)
+def test_an_ego_warned_while_passing_a_spreading_car_drives_on_past_it(key, delay):
+    """In these episodes of seed 8 the ego, faster by 6-8 m/s, is level with the spreading car when warned; braking
+    would hold it beside the car as the car drifts into its lane (the unwarned ego, passing on, escapes)."""
+    env, episode = _closed_loop_episode(8, key)
+    assert episode.behaviour in ("right_spreading", "left_spreading")
+    unwarned = drive(env, ReactiveEgo(), episode, Unwarned())
+    warned = drive(env, ReactiveEgo(), episode, _LateOracle(delay))
+    assert not unwarned.crashed and unwarned.min_ttc < 1.0
+    assert not warned.crashed and warned.mean_speed > unwarned.mean_speed
+
+
+def test_an_ego_warned_about_a_braking_reever_never_moves_in_front_of_faster_traffic():
+    """Seed 8, aggressive reeving warned 2.5 s after onset: holding back slows the ego to about 10 m/s, and the lane
+    beside holds a car 16 m behind closing at 12 m/s, outside the 20 m window of a free lane but not clear."""
+    env, episode = _closed_loop_episode(8, "anomaly-208")
+    assert episode.behaviour == "aggressive_reeving"
+    assert not drive(env, ReactiveEgo(), episode, _LateOracle(2.5)).crashed
+
+
+def test_a_car_straddling_a_line_is_in_both_lanes_and_fast_traffic_behind_leaves_a_lane_unclear():
+    env, episode = _closed_loop_episode(8, "anomaly-208")
+    env.reset(seed=episode.env_seed, options={"config": episode.env_config()})
+    road, me = env.unwrapped.road, env.unwrapped.vehicle
+    other, threat = [v for v in road.vehicles if v is not me][:2]
+    road.vehicles = [me, other, threat]
+    left, right = (road.network.get_lane((*me.lane_index[:2], k)) for k in (0, 1))
+    s = left.local_coordinates(me.position)[0]
+    other.position = (left.position(s + 60.0, 0.0) + right.position(s + 60.0, 0.0)) / 2  # on the line between them
+    assert overlaps_lane(left, other) and overlaps_lane(right, other)
+    assert not (in_lane(left, other.position) and in_lane(right, other.position))
+    threat.position, threat.heading = right.position(s + 150.0, 0.0), right.heading_at(s + 150.0)  # far ahead
+    ego, lane = ReactiveEgo(), (*me.lane_index[:2], 0)
+    other.position = left.position(s - 30.0, 0.0)  # in the lane, a 25 m bumper gap behind the ego
+    other.speed = me.speed + 20.0
+    assert ego.lane_free(env.unwrapped, lane)  # normal driving's 20 m window sees nothing
+    assert not ego.lane_clear(env.unwrapped, lane, threat, 1.5)  # closing at 20 m/s needs 57 m of braking at 3.5 m/s2
+    other.speed = me.speed
+    assert ego.lane_clear(env.unwrapped, lane, threat, 1.5)
+    threat.position = (left.position(s + 8.0, 0.0) + right.position(s + 8.0, 0.0)) / 2  # just ahead, on the line
+    assert not ego.lane_clear(env.unwrapped, lane, threat, 1.5)
+
+
+def test_clearing_time_is_the_time_to_cover_a_distance_from_a_speed_at_a_constant_acceleration():
+    assert clearing_time(0.0, 5.0, 4.0) == 0.0
+    assert clearing_time(8.0, 0.0, 4.0) == pytest.approx(2.0)  # 8 = 4 t^2 / 2
+    assert clearing_time(6.0, 4.0, 2.0) == pytest.approx(1.0 * (-4 + np.sqrt(16 + 24)) / 2)
+    t = clearing_time(5.0, -3.0, 8.0)
+    assert -3.0 * t + 4.0 * t**2 == pytest.approx(5.0)
