@@ -62,7 +62,7 @@ normal driving unchanged but for the overtaking. The reaction to a threat follow
    a slower car drives on past it, one level with a car drops behind;
 4. behind (lengthwise clear, in the back): **let pass**: a threat closing in in the ego's lane
    moves the ego away to a clear neighbour lane (as in rule 1), once per threat (one that follows
-   it there is not run from again); else normal driving.
+   it there is not run from again); else normal driving, overtaking included.
 """
 
 from __future__ import annotations
@@ -451,14 +451,14 @@ class ReactiveEgo(PassiveEgo):
         return self.command(env, accelerate if ahead < behind else brake)
 
     def let_pass(self, env, threat, rel: Relative) -> np.ndarray:
-        """Rule 4: make way for a threat behind: out of its way, once, if it closes in in the ego's lane; else drive
-        on."""
+        """Rule 4: make way for a threat behind: out of its way, once, if it closes in in the ego's lane; else normal
+        driving, overtaking included (a tailgater is no reason to stay behind a slow leader)."""
         if rel.side_gap < 0 and rel.closing > 0 and threat.vid not in self._made_way and not self.changing_lane(env):
             away = self.away_lane(env, threat, self.horizon)
             if away is not None:
                 self._made_way.add(threat.vid)
                 return self.drive_on(env, away)
-        return self.cruise(env, overtake=False)
+        return self.cruise(env)
 
     def away_lane(self, env, threat, t: float) -> tuple | None:
         """The clear neighbour lane furthest sideways from where ``threat`` will be in ``t`` [s], if it gains at least

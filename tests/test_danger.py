@@ -167,6 +167,15 @@ def test_an_ego_warned_about_a_braking_reever_never_moves_in_front_of_faster_tra
     assert not drive(env, ReactiveEgo(), episode, _LateOracle(2.5)).crashed
 
 
+def test_an_ego_warned_about_a_tailgater_still_overtakes_the_slowing_car_ahead():
+    """Seed 102: traffic ahead slows to 4 m/s; the unwarned ego overtakes it, and the warned one must too rather than
+    brake in front of a car sitting on its bumper."""
+    env, episode = _closed_loop_episode(102, "anomaly-99")
+    assert episode.behaviour == "tailgating"
+    assert not drive(env, ReactiveEgo(), episode, Unwarned()).crashed
+    assert not drive(env, ReactiveEgo(), episode, Oracle()).crashed
+
+
 def test_a_car_straddling_a_line_is_in_both_lanes_and_fast_traffic_behind_leaves_a_lane_unclear():
     env, episode = _closed_loop_episode(8, "anomaly-208")
     env.reset(seed=episode.env_seed, options={"config": episode.env_config()})
