@@ -202,6 +202,6 @@ def test_a_car_straddling_a_line_is_in_both_lanes_and_fast_traffic_behind_leaves
 def test_clearing_time_is_the_time_to_cover_a_distance_from_a_speed_at_a_constant_acceleration():
     assert clearing_time(0.0, 5.0, 4.0) == 0.0
     assert clearing_time(8.0, 0.0, 4.0) == pytest.approx(2.0)  # 8 = 4 t^2 / 2
-    assert clearing_time(6.0, 4.0, 2.0) == pytest.approx(1.0 * (-4 + np.sqrt(16 + 24)) / 2)
-    t = clearing_time(5.0, -3.0, 8.0)
-    assert -3.0 * t + 4.0 * t**2 == pytest.approx(5.0)
+    for distance, speed, acceleration in ((6.0, 4.0, 2.0), (5.0, -3.0, 8.0)):  # passing on, and reversing the speed
+        t = clearing_time(distance, speed, acceleration)
+        assert t > 0 and speed * t + acceleration * t**2 / 2 == pytest.approx(distance)
