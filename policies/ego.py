@@ -42,7 +42,11 @@ fast that braking at ``comfort_brake`` would not stop the closing before the bod
 threat's body reaching into it neither in ``horizon`` nor when the ego draws level with it. The vehicle is
 a *threat* when its body, projected at its lateral closing speed for ``horizon`` [s], comes within
 ``reach`` [m] of the ego's sideways (:func:`relative`); a warned vehicle that is no threat leaves
-normal driving unchanged but for the overtaking. The reaction to a threat follows its geometry:
+normal driving unchanged but for the overtaking. A threat the ego has reacted to stays warned for
+``hold`` [s] after its last warning, as a driver keeps watching a car it was warned about: a car
+that ends its manoeuvre astride a line, where normal driving's cruise control (which follows cars
+by their centre) does not see it, is still held back from. The reaction to a threat follows its
+geometry:
 
 1. oncoming (heading against the ego, closing): **move away** to the clear lane of the ego's
    carriageway furthest, by at least ``LATERAL_MARGIN`` [m], from where the threat will be
@@ -353,6 +357,7 @@ class ReactiveEgo(PassiveEgo):
         react_range: [m] a warned vehicle further than this along the lane is ignored.
         reach: [m] a warned vehicle whose body comes this close sideways is a threat.
         horizon: [s] how far ahead sideways motion is projected.
+        hold: [s] a threat the ego reacted to stays warned this long after its last warning.
     """
 
     name = "reactive"
@@ -363,6 +368,7 @@ class ReactiveEgo(PassiveEgo):
         react_range: float = 120.0,
         reach: float = 4.0,
         horizon: float = 1.5,
+        hold: float = 2.0,
         **driving: float,
     ) -> None:
         super().__init__(**driving)
@@ -370,22 +376,28 @@ class ReactiveEgo(PassiveEgo):
         self.react_range = react_range
         self.reach = reach
         self.horizon = horizon
+        self.hold = hold
         self._made_way: set[int] = set()  # ids of the threats behind the ego has moved out of the way of
+        self._held: dict[int, float] = {}  # ids of the threats reacted to: [s] env time of their last warning
 
     def reset(self, env) -> None:
         self._made_way = set()
+        self._held = {}
 
     def act(self, env, warned: Collection[int] = (), scores: Mapping[int, float] | None = None) -> np.ndarray:
         """This step's action, warned about the vehicles ``warned`` (ids)."""
         env = env.unwrapped
         ego = env.vehicle
-        near = self.threats(env, warned)
+        self._held = {vid: t for vid, t in self._held.items() if env.time - t <= self.hold}
+        near = self.threats(env, {*warned, *self._held})
         if not near:
             return self.cruise(env)
         threat = min(near, key=lambda v: float(np.linalg.norm(v.position - ego.position)))
         rel = relative(ego.lane, ego, threat)
         if min(rel.side_gap, rel.side_gap_in(self.horizon)) >= self.reach:
             return self.cruise(env, overtake=False)
+        if threat.vid in warned:
+            self._held[threat.vid] = float(env.time)
         if rel.oncoming and rel.closing > 0:
             return self.avoid_oncoming(env, threat, rel)
         if rel.gap <= 0:

@@ -176,6 +176,37 @@ def test_an_ego_warned_about_a_tailgater_still_overtakes_the_slowing_car_ahead()
     assert not drive(env, ReactiveEgo(), episode, Oracle()).crashed
 
 
+def test_an_ego_keeps_holding_back_from_a_spreading_car_left_astride_the_line_when_its_warning_ends():
+    """Seed 8, left spreading: the ego moves into the lane the car leaves, the car stops on the line, and after its
+    label (the oracle's warning) ends it drifts back in front of the ego. Cruise control follows cars by their
+    centre and does not see it: with no hold the warned ego runs into it, as the unwarned one does not."""
+    env, episode = _closed_loop_episode(8, "anomaly-70")
+    assert episode.behaviour == "left_spreading"
+    assert not drive(env, ReactiveEgo(), episode, Unwarned()).crashed
+    assert drive(env, ReactiveEgo(hold=0.0), episode, Oracle()).crashed
+    assert not drive(env, ReactiveEgo(), episode, Oracle()).crashed
+
+
+def test_a_held_threat_is_let_go_after_the_hold():
+    env, episode = _closed_loop_episode(8, "anomaly-70")
+    env.reset(seed=episode.env_seed, options={"config": episode.env_config()})
+    me = env.unwrapped.vehicle
+    threat = min(
+        (v for v in env.unwrapped.road.vehicles if v is not me), key=lambda v: np.linalg.norm(v.position - me.position)
+    )
+    lane = me.lane
+    s = lane.local_coordinates(me.position)[0]
+    threat.position, threat.heading, threat.speed = lane.position(s + 15.0, 0.0), lane.heading_at(s + 15.0), 5.0
+    ego, unwarned = ReactiveEgo(hold=1.0), ReactiveEgo()
+    ego.reset(env), unwarned.reset(env)
+    calm = unwarned.act(env)[0]  # the acceleration (a lane it moved away to stays its target)
+    assert ego.act(env, {threat.vid})[0] < calm  # a slow car 15 m ahead: it brakes harder than cruise control
+    env.unwrapped.time += 0.8
+    assert ego.act(env)[0] < calm  # still held
+    env.unwrapped.time += 0.4
+    assert ego.act(env)[0] == calm  # 1.2 s after its warning: let go
+
+
 def test_a_car_straddling_a_line_is_in_both_lanes_and_fast_traffic_behind_leaves_a_lane_unclear():
     env, episode = _closed_loop_episode(8, "anomaly-208")
     env.reset(seed=episode.env_seed, options={"config": episode.env_config()})
