@@ -62,6 +62,7 @@ def test_the_episodes_needed_shrink_the_paired_interval_into_the_difference():
     assert summary.episodes_to_separate({"difference": 0.1, "ci95": [-0.1, 0.3], "apart": False}) == 4.0
     assert summary.episodes_to_separate({"difference": -0.1, "ci95": [-0.3, 0.1], "apart": False}) == 4.0
     assert summary.episodes_to_separate({"difference": None, "ci95": None, "apart": False}) is None
+    assert summary.episodes_to_separate({"difference": 2e-17, "ci95": [-0.1, 0.1], "apart": False}) is None
 
 
 def test_no_avoidable_collision_gives_no_figure():

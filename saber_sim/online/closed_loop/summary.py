@@ -91,12 +91,16 @@ def difference(first: np.ndarray, second: np.ndarray) -> dict:
     }
 
 
+ROUNDING = 1e-9  # a difference of shares below this is summation rounding, not a difference
+
+
 def episodes_to_separate(diff: Mapping) -> float | None:
     """How many times the episodes would tell two figures apart by their paired :func:`difference`: 1 where
     they are apart now, else the factor that shrinks its interval (as 1 / sqrt(episodes)) until its
-    half-width fits in the difference; None where the difference is missing or zero."""
+    half-width fits in the difference; None where the difference is missing or zero (to rounding: two figures
+    that differ in no episode)."""
     d, ci = diff["difference"], diff["ci95"]
-    if d is None or ci is None or d == 0:
+    if d is None or ci is None or abs(d) < ROUNDING:
         return None
     if diff["apart"]:
         return 1.0
