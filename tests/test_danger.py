@@ -198,7 +198,8 @@ def test_a_held_threat_is_let_go_after_the_hold():
     s = lane.local_coordinates(me.position)[0]
     threat.position, threat.heading, threat.speed = lane.position(s + 15.0, 0.0), lane.heading_at(s + 15.0), 5.0
     ego, unwarned = ReactiveEgo(hold=1.0), ReactiveEgo()
-    ego.reset(env), unwarned.reset(env)
+    ego.reset(env)
+    unwarned.reset(env)
     calm = unwarned.act(env)[0]  # the acceleration (a lane it moved away to stays its target)
     assert ego.act(env, {threat.vid})[0] < calm  # a slow car 15 m ahead: it brakes harder than cruise control
     env.unwrapped.time += 0.8
