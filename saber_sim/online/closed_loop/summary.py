@@ -19,6 +19,7 @@ from saber_sim.util.errors import UserError
 
 SUMMARY_BUDGETS = (0.3, 10.0)  #: [1/h] the budgets whose avoided shares the summary figure averages
 BOOTSTRAP = 1000  #: resamples of the anomaly episodes for the 95 % intervals
+ROUNDING = 1e-9  #: a difference of shares below this is summation rounding, not a difference
 
 
 @dataclass(frozen=True)
@@ -89,9 +90,6 @@ def difference(first: np.ndarray, second: np.ndarray) -> dict:
         "ci95": ci,
         "apart": ci is not None and (ci[0] > 0 or ci[1] < 0),
     }
-
-
-ROUNDING = 1e-9  # a difference of shares below this is summation rounding, not a difference
 
 
 def episodes_to_separate(diff: Mapping) -> float | None:
