@@ -80,6 +80,17 @@ def test_a_checkpoint_from_before_the_across_lane_weight_scores_both_axes_at_the
     assert detector_from_checkpoint(ckpt).across_weight == 1.0
 
 
+@pytest.mark.parametrize("options", [{}, {"per_axis": False}, {"history": 1}, {"history": 3, "horizons": (2, 12)}])
+def test_the_last_steps_errors_alone_equal_the_windows_last_step_to_the_digit(drifts, options):
+    preset, tables, fitted = drifts
+    train, val, test = (frame_tensors(tables[k], preset.dt) for k in ("train", "val", "test"))
+    det = MultiHorizon(**options).fit(train, val) if options else fitted
+    batch = gather(test, window_starts(test, det.window), det.window, det.radius)
+    last = det.last_errors(batch)
+    assert np.isfinite(last).sum() > 100
+    np.testing.assert_array_equal(last, det.window_errors(batch)[:, -1])
+
+
 def test_the_wrappers_live_scores_equal_the_causal_offline_scores(drifts):
     preset, _, det = drifts
     assert assert_live_scores_equal_offline(det, preset) > 0

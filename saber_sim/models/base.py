@@ -10,6 +10,8 @@ simulator. Scores are per vehicle per step; higher means more abnormal.
 - :meth:`Detector.score_vehicles`: the paper's offline score, the mean of those errors over
   every window containing the step, ``(F, N)``.
 - :meth:`Detector.decision_function`: the frame score ``AS_t``, max over vehicles, ``(F,)``.
+- :meth:`Detector.last_errors`: the errors of each window's last step, ``(B, N)``; a model may
+  compute them without the window's other steps.
 - :meth:`Detector.causal_vehicle_scores`: the online score, the error of step t in the one
   window that ends at t (the only window containing t that is complete at t).
 """
@@ -103,6 +105,11 @@ class Detector(ABC):
             s = starts[i : i + self.eval_batch_size]
             yield s, gather(frames, s, self.window, self.radius)
 
+    def last_errors(self, batch: WindowBatch) -> np.ndarray:
+        """The errors ``(B, N)`` of each window's last step: :meth:`window_errors`' last step, which a model that
+        needs no other step's errors for it computes alone (equal to the digit)."""
+        return self.window_errors(batch)[:, -1]
+
     def starts_errors(self, frames: FrameTensors, starts: np.ndarray) -> np.ndarray:
         """Per-step errors ``(W, T, N)`` of the windows of ``frames`` starting at ``starts`` (ascending):
         :meth:`window_errors` batch by batch."""
@@ -126,7 +133,7 @@ class Detector(ABC):
         starts = window_starts(frames, self.window)
         out = np.full((len(frames), frames.n_slots), np.nan)
         for s, batch in self._batches(frames, starts):
-            out[s + self.window - 1] = self.window_errors(batch)[:, -1]
+            out[s + self.window - 1] = self.last_errors(batch)
         return out
 
     def predict(self, frames: FrameTensors) -> np.ndarray:
@@ -229,8 +236,8 @@ StepScorer = Callable[[WindowBatch, np.ndarray, int], np.ndarray]
 
 
 def window_scorer(detector: Detector) -> StepScorer:
-    """The detector's own incremental scorer (``detector.step_scorer()``) or, without one, its window errors."""
+    """The detector's own incremental scorer (``detector.step_scorer()``) or, without one, its last-step errors."""
     make = getattr(detector, "step_scorer", None)
     if make is not None:
         return make()
-    return lambda batch, vehicle_ids, t: detector.window_errors(batch)[0, -1]
+    return lambda batch, vehicle_ids, t: detector.last_errors(batch)[0]

@@ -70,6 +70,9 @@ class Ensemble(Detector):
     def window_errors(self, batch: WindowBatch) -> np.ndarray:
         return self._combine([m.window_errors(batch) for m in self.members])
 
+    def last_errors(self, batch: WindowBatch) -> np.ndarray:
+        return self._combine([m.last_errors(batch) for m in self.members])
+
     def starts_errors(self, frames: FrameTensors, starts: np.ndarray) -> np.ndarray:
         """Every member's own errors, combined, where a member has a way of its own (else one pass for all)."""
         if not self._own_way("starts_errors"):

@@ -196,10 +196,38 @@ class MultiHorizon(Detector):
             out[i, :, self.history - 1 + h :] = displacement_ahead(batch, axes, h)[:, self.history - 1 :] - guess
         return np.where(batch.vehicle_mask[None, :, None, :, None], out, np.nan)
 
-    def window_errors(self, batch: WindowBatch) -> np.ndarray:
-        errors = self._distance(self.forecast_residuals(batch)) / self.scales.reshape(
-            (len(self.horizons), 1, 1, 1) + self.scales.shape[1:]
+    def last_residuals(self, batch: WindowBatch) -> np.ndarray:
+        """``(H, B, N, 2)`` [m]: :meth:`forecast_residuals` at each window's last step, the states built only at
+        the origins it is forecast from (each with the ``history - 1`` steps before it, where its lags lie)."""
+        if self.weights is None:
+            raise RuntimeError(f"{self.name}: fit it on normal frames first")
+        last = batch.X.shape[1] - 1
+        origins = [last - h for h in self.horizons]
+        steps = [k - lag for k in origins for lag in range(self.history - 1, -1, -1)]
+        sub = WindowBatch(
+            **{f: getattr(batch, f)[:, steps] for f in ("X", "L", "L_mask", "R", "R_mask", "C")},
+            vehicle_mask=batch.vehicle_mask,
         )
+        along, left = lane_axes(sub)
+        f = self._design(origin_features(sub, (along, left), self.history, self.beside))
+        out = []
+        for i, k in enumerate(origins):
+            row = (i + 1) * self.history - 1  # origin k's step in ``sub``
+            d = (batch.C[:, last] - batch.C[:, k]).astype(float)
+            shown = np.stack([np.sum(d * along[:, row], axis=-1), np.sum(d * left[:, row], axis=-1)], axis=-1)
+            out.append(shown - f[:, row] @ self.weights[i])
+        return np.where(batch.vehicle_mask[None, :, :, None], np.stack(out), np.nan)
+
+    def window_errors(self, batch: WindowBatch) -> np.ndarray:
+        return self._errors(self.forecast_residuals(batch))
+
+    def last_errors(self, batch: WindowBatch) -> np.ndarray:
+        return self._errors(self.last_residuals(batch))
+
+    def _errors(self, residuals: np.ndarray) -> np.ndarray:
+        """Errors ``(...)`` of residuals ``(H, ..., 2)``: each horizon's over its scale, the largest of them."""
+        scales = self.scales.reshape((len(self.horizons),) + (1,) * (residuals.ndim - 2) + self.scales.shape[1:])
+        errors = self._distance(residuals) / scales
         if self.per_axis:
             errors[..., 1] *= self.across_weight
             errors = np.max(errors, axis=-1)  # NaN stays NaN: both axes are missing together
