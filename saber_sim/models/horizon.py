@@ -209,14 +209,11 @@ class MultiHorizon(Detector):
             vehicle_mask=batch.vehicle_mask,
         )
         along, left = lane_axes(sub)
-        f = self._design(origin_features(sub, (along, left), self.history, self.beside))
-        out = []
-        for i, k in enumerate(origins):
-            row = (i + 1) * self.history - 1  # origin k's step in ``sub``
-            d = (batch.C[:, last] - batch.C[:, k]).astype(float)
-            shown = np.stack([np.sum(d * along[:, row], axis=-1), np.sum(d * left[:, row], axis=-1)], axis=-1)
-            out.append(shown - f[:, row] @ self.weights[i])
-        return np.where(batch.vehicle_mask[None, :, :, None], np.stack(out), np.nan)
+        rows = np.arange(1, len(origins) + 1) * self.history - 1  # each origin's step in ``sub``
+        guess = self._design(origin_features(sub, (along, left), self.history, self.beside))[:, rows] @ self.weights
+        d = (batch.C[:, last : last + 1] - batch.C[:, origins]).astype(float)  # (B, H, N, 2)
+        shown = np.stack([np.sum(d * along[:, rows], axis=-1), np.sum(d * left[:, rows], axis=-1)], axis=-1)
+        return np.where(batch.vehicle_mask[None, :, :, None], (shown - guess).transpose(1, 0, 2, 3), np.nan)
 
     def window_errors(self, batch: WindowBatch) -> np.ndarray:
         return self._errors(self.forecast_residuals(batch))
