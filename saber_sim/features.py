@@ -105,13 +105,7 @@ def frame_tensors(
     frame = ep_offset[ep_inverse] + steps - t_min[ep_inverse]
     n_frames = int(ep_len.sum())
 
-    # Slot of each row: rank of its vehicle id within the episode.
-    pair = np.stack([ep_inverse, vids], axis=1)
-    uniq_pairs, pair_inverse = np.unique(pair, axis=0, return_inverse=True)
-    pair_inverse = pair_inverse.reshape(-1)
-    first_of_episode = np.searchsorted(uniq_pairs[:, 0], uniq_pairs[:, 0], side="left")
-    pair_slot = np.arange(len(uniq_pairs)) - first_of_episode
-    slot = pair_slot[pair_inverse]
+    slot = _slots(ep_inverse, vids, len(ep_keys))
     needed = int(slot.max()) + 1 if len(slot) else 1
     n = needed if n_slots is None else n_slots
     if needed > n:
@@ -144,6 +138,16 @@ def frame_tensors(
         np.concatenate([np.arange(a, b + 1) for a, b in zip(t_min, t_max)]) if len(ep_keys) else np.zeros(0, np.int64)
     )
     return FrameTensors(X, C, L, L_mask, present, label, frame_episode, frame_t.astype(np.int64), vehicle_id)
+
+
+def _slots(episode_index: np.ndarray, vehicle_ids: np.ndarray, episodes: int) -> np.ndarray:
+    """Each row's slot: the rank of its vehicle id within its episode (of ``episodes``)."""
+    if episodes == 1:  # a live step: the ids' own rank, without the slower unique of (episode, id) pairs
+        return np.unique(vehicle_ids, return_inverse=True)[1].reshape(-1)
+    pair = np.stack([episode_index, vehicle_ids], axis=1)
+    uniq_pairs, pair_inverse = np.unique(pair, axis=0, return_inverse=True)
+    first_of_episode = np.searchsorted(uniq_pairs[:, 0], uniq_pairs[:, 0], side="left")
+    return (np.arange(len(uniq_pairs)) - first_of_episode)[pair_inverse.reshape(-1)]
 
 
 def concat_frames(parts: Sequence[FrameTensors]) -> FrameTensors:

@@ -112,3 +112,12 @@ def test_lone_vehicle_padded_to_more_slots():
     assert b.X.shape[2] == 3 and b.vehicle_mask[:, 0].all() and not b.vehicle_mask[:, 1:].any()
     with pytest.raises(ValueError, match="n_slots"):
         frame_tensors(_table(), DT, n_slots=1)
+
+
+def test_an_episodes_tensors_are_the_same_alone_and_beside_another_episode():
+    first = _table(6, missing={(0, 0)}).assign(vehicle_id=lambda d: d["vehicle_id"].map({0: 9, 1: 4}))
+    second = _table(4).assign(episode_id=1, vehicle_id=lambda d: d["vehicle_id"] + 20)
+    alone, both = frame_tensors(first, DT), frame_tensors(pd.concat([second, first]), DT)
+    assert alone.vehicle_id[0].tolist() == [4, -1] and alone.vehicle_id[1].tolist() == [4, 9]  # slots by id rank
+    for field in ("X", "C", "L", "L_mask", "present", "label", "vehicle_id", "t"):
+        np.testing.assert_array_equal(getattr(alone, field), getattr(both, field)[: len(alone)])
