@@ -4,13 +4,13 @@
         [--repeats 3] [--threads 1]
 
 For each run, the offline score (``score_vehicles``) and the causal score (``causal_vehicle_scores``)
-of a split, computed two ways in one process: window by window (:class:`~saber_sim.models.base.Detector`'s
-own ``starts_errors`` and ``causal_vehicle_scores``: every window through the whole network) and as the
-detector computes them (SABeR's family: each step's embedding and lane features computed once for the
-consecutive windows that hold the same vehicles, and the causal score propagated and decoded at each
-window's last step only). Reported: the best of ``--repeats`` wall-clock times of each, their ratio, and
-the largest difference between the two scores (0 where they agree to the bit). Times depend on the
-machine: give it, and the commit, with them.
+of a split, computed two ways in one process: window by window (every window through the detector's whole
+``window_errors``, the causal score its last step) and as the detector computes them (SABeR's family: each
+step's embedding and lane features computed once for the consecutive windows that hold the same vehicles,
+and the causal score propagated and decoded at each window's last step only; the multi-horizon forecaster:
+the causal score forecast from its origins alone, ``last_errors``). Reported: the best of ``--repeats``
+wall-clock times of each, their ratio, and the largest difference between the two scores (0 where they
+agree to the bit). Times depend on the machine: give it, and the commit, with them.
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ import numpy as np
 import torch
 
 from saber_sim.cli import run_reporting_errors
-from saber_sim.features import FrameTensors, scatter_window_scores, window_starts
+from saber_sim.features import FrameTensors, gather, scatter_window_scores, window_starts
 from saber_sim.models.base import Detector
 from saber_sim.offline.training import load_splits
 from saber_sim.runs import detector_and_preset
@@ -51,6 +51,16 @@ def _errors(cls: type[Detector], detector: Detector, frames: FrameTensors) -> tu
     """The window starts of ``frames`` and the errors of their windows by ``cls``'s ``starts_errors``."""
     starts = window_starts(frames, detector.window)
     return starts, cls.starts_errors(detector, frames, starts)
+
+
+def causal_window_by_window(detector: Detector, frames: FrameTensors) -> np.ndarray:
+    """The causal score ``(F, N)`` as the last step of each window's whole ``window_errors``."""
+    starts, T = window_starts(frames, detector.window), detector.window
+    out = np.full((len(frames), frames.n_slots), np.nan)
+    for i in range(0, len(starts), detector.eval_batch_size):
+        s = starts[i : i + detector.eval_batch_size]
+        out[s + T - 1] = detector.window_errors(gather(frames, s, T, detector.radius))[:, -1]
+    return out
 
 
 def largest_difference(a: np.ndarray, b: np.ndarray) -> float:
@@ -79,7 +89,7 @@ def main(argv: list[str] | None = None) -> None:
         detector, _ = detector_and_preset(run)
         window_by_window = {
             "score_vehicles": lambda f, d=detector: scatter_window_scores(f, *_errors(Detector, d, f)),
-            "causal_vehicle_scores": lambda f, d=detector: Detector.causal_vehicle_scores(d, f),
+            "causal_vehicle_scores": lambda f, d=detector: causal_window_by_window(d, f),
         }
         for score in SCORES:
             alone, a = best_time(window_by_window[score], frames, args.repeats)
