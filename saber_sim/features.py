@@ -142,7 +142,7 @@ def frame_tensors(
 
 def _slots(episode_index: np.ndarray, vehicle_ids: np.ndarray, episodes: int) -> np.ndarray:
     """Each row's slot: the rank of its vehicle id within its episode (of ``episodes``)."""
-    if episodes == 1:  # a live step: the ids' own rank, without the slower unique of (episode, id) pairs
+    if episodes == 1:  # a live step or one drive: the ids' own rank, without the slower unique of (episode, id) pairs
         return np.unique(vehicle_ids, return_inverse=True)[1].reshape(-1)
     pair = np.stack([episode_index, vehicle_ids], axis=1)
     uniq_pairs, pair_inverse = np.unique(pair, axis=0, return_inverse=True)
