@@ -38,7 +38,8 @@ the lane, with the full authority of :data:`ACCELERATION_RANGE` and no overtakin
 to must be *clear* (:meth:`ReactiveEgo.lane_clear`), a stricter test than normal driving's free
 lane: no body overlapping the lane at a bumper gap below ``lane_change_gap`` [m] (a car straddling
 the line counts in both lanes), no vehicle in it closing in on the ego, from behind or ahead, so
-fast that braking at ``comfort_brake`` would not stop the closing before the bodies meet, and the
+fast that braking at ``comfort_brake`` would not stop the closing before the bodies meet (a car
+ahead going on slowing as it slows now, to a stop at most: :func:`least_gap`), and the
 threat's body reaching into it neither in ``horizon`` nor when the ego draws level with it. The vehicle is
 a *threat* when its body, projected at its lateral closing speed for ``horizon`` [s], comes within
 ``reach`` [m] of the ego's sideways (:func:`relative`); a warned vehicle that is no threat leaves
@@ -122,6 +123,29 @@ def clearing_time(distance: float, speed: float, acceleration: float) -> float:
     if distance <= 0:
         return 0.0
     return (-speed + math.sqrt(speed**2 + 2 * acceleration * distance)) / acceleration
+
+
+def least_gap(gap: float, speed: float, brake: float, leader_speed: float, leader_brake: float) -> float:
+    """[m] the least bumper gap to a leader ``gap`` [m] ahead while the follower brakes at ``brake`` [m/s2] > 0 from
+    ``speed`` [m/s] and the leader slows at ``leader_brake`` [m/s2] >= 0 from ``leader_speed`` [m/s], each to a stop
+    at most. A leader at a constant speed, or not driving the lane's way, goes on at it: the follower brakes until the
+    speeds are equal."""
+    closing = speed - leader_speed
+    if leader_brake <= 0 or leader_speed <= 0:
+        return gap - closing**2 / (2 * brake) if closing > 0 else gap
+    stop = max(speed, 0.0) / brake
+    times = [0.0, stop]  # after the follower's stop the gap only grows
+    if brake != leader_brake:
+        level = closing / (brake - leader_brake)  # the speeds are equal, both still moving
+        if 0 < level < min(stop, leader_speed / leader_brake):
+            times.append(level)
+    return min(gap + _braked(leader_speed, leader_brake, t) - _braked(speed, brake, t) for t in times)
+
+
+def _braked(speed: float, brake: float, t: float) -> float:
+    """[m] covered in ``t`` [s] braking at ``brake`` [m/s2] > 0 from ``speed`` [m/s], standing once stopped."""
+    t = min(t, max(speed, 0.0) / brake)
+    return speed * t - brake * t**2 / 2
 
 
 def _along(lane, vehicle) -> tuple[float, float]:
@@ -487,9 +511,10 @@ class ReactiveEgo(PassiveEgo):
     def lane_clear(self, env, lane_index: tuple, threat, t: float) -> bool:
         """Whether the ego may move to ``lane_index`` away from ``threat``: no other vehicle whose body overlaps the
         lane is at a bumper gap below ``lane_change_gap`` [m] along it, or closes in on the ego faster than braking at
-        ``comfort_brake`` stops before the bodies meet; and the threat's body, moved on at its current velocity,
-        reaches into it neither in ``t`` [s] nor when the ego draws level with it (now, beside the ego): a car
-        ahead that leaves the lane before the ego gets there is passed behind."""
+        ``comfort_brake`` stops before the bodies meet (one ahead going on slowing at its current deceleration);
+        and the threat's body, moved on at its current velocity, reaches into it neither in ``t`` [s] nor when the
+        ego draws level with it (now, beside the ego): a car ahead that leaves the lane before the ego gets there is
+        passed behind."""
         ego = env.vehicle
         lane = env.road.network.get_lane(lane_index)
         rel = relative(ego.lane, ego, threat)
@@ -502,8 +527,11 @@ class ReactiveEgo(PassiveEgo):
                 continue
             s, v_s = _along(lane, v)
             gap = abs(s - s_ego) - (ego.LENGTH + v.LENGTH) / 2
-            closing = (v_s - v_ego) if s < s_ego else (v_ego - v_s)
-            if gap < self.lane_change_gap or (closing > 0 and closing**2 > 2 * self.comfort_brake * gap):
+            if s < s_ego:  # it brakes for the ego
+                least = least_gap(gap, v_s, self.comfort_brake, v_ego, 0.0)
+            else:  # the ego brakes for it, and it goes on slowing as it does now
+                least = least_gap(gap, v_ego, self.comfort_brake, v_s, max(-v.action["acceleration"], 0.0))
+            if gap < self.lane_change_gap or least < 0:
                 return False
         return True
 

@@ -12,7 +12,7 @@ from envs.placement import subject_spot
 from envs.road import EASTBOUND, RoadGeometry, build_network
 from policies.behaviour import DEFAULT_AHEAD, EgoPlacement, get_behaviour
 from policies.driver import DriverDistribution
-from policies.ego import ReactiveEgo, clearing_time, in_lane, overlaps_lane
+from policies.ego import ReactiveEgo, clearing_time, in_lane, least_gap, overlaps_lane
 from saber_sim.data.presets import MAAD_CLASSES, get_preset
 from saber_sim.online.closed_loop.drive import Drive, Setup, drive
 from saber_sim.online.closed_loop.episodes import plan
@@ -136,10 +136,10 @@ class _LateOracle(Oracle):
         return (warned if env.time >= env.scene["onset"] + self.delay - 1e-9 else frozenset()), scores
 
 
-def _closed_loop_episode(seed: int, key: str):
-    """One episode of the closed loop's plan (every MAAD class, 20 episodes each) and an env to drive it."""
+def _closed_loop_episode(seed: int, key: str, per_class: int = 20):
+    """One episode of the closed loop's plan (every MAAD class, ``per_class`` episodes each) and an env to drive it."""
     preset = get_preset("maad")
-    episode = next(e for e in plan(preset, list(MAAD_CLASSES), 20, 0.0, seed, "anomaly") if e.key == key)
+    episode = next(e for e in plan(preset, list(MAAD_CLASSES), per_class, 0.0, seed, "anomaly") if e.key == key)
     return DividedHighwayEnv(config=Setup(preset, ()).env_config(ReactiveEgo())), episode
 
 
@@ -174,6 +174,16 @@ def test_an_ego_warned_about_a_tailgater_still_overtakes_the_slowing_car_ahead()
     assert episode.behaviour == "tailgating"
     assert not drive(env, ReactiveEgo(), episode, Unwarned()).crashed
     assert not drive(env, ReactiveEgo(), episode, Oracle()).crashed
+
+
+def test_an_ego_making_way_for_a_tailgater_never_moves_in_behind_a_slowing_car_it_cannot_stop_for():
+    """Seed 9 at 40 episodes per class, tailgating warned 4.5 s after onset: the lane by the divider holds a car
+    about 30 m ahead, closing at 10.5 m/s and slowing from 15 to 10 m/s; at a constant speed braking at 3.5 m/s2
+    would stop the closing in time, with the car slowing it does not."""
+    env, episode = _closed_loop_episode(9, "anomaly-186", per_class=40)
+    assert episode.behaviour == "tailgating"
+    assert not drive(env, ReactiveEgo(), episode, Unwarned()).crashed
+    assert not drive(env, ReactiveEgo(), episode, _LateOracle(4.5)).crashed
 
 
 def test_an_ego_keeps_holding_back_from_a_spreading_car_left_astride_the_line_when_its_warning_ends():
@@ -228,6 +238,50 @@ def test_a_car_straddling_a_line_is_in_both_lanes_and_fast_traffic_behind_leaves
     other.speed = me.speed
     assert ego.lane_clear(env.unwrapped, lane, threat, 1.5)
     threat.position = (left.position(s + 8.0, 0.0) + right.position(s + 8.0, 0.0)) / 2  # just ahead, on the line
+    assert not ego.lane_clear(env.unwrapped, lane, threat, 1.5)
+
+
+def _least_gap_stepped(gap, speed, brake, leader_speed, leader_brake, dt=1e-4):
+    """``least_gap`` by stepping both cars until the follower stops (the leader stopping too if it slows)."""
+    least, v, u = gap, speed, leader_speed
+    while v > 0:
+        v_next = max(v - brake * dt, 0.0)
+        u_next = max(u - leader_brake * dt, 0.0) if leader_brake > 0 else u
+        gap += (u + u_next) / 2 * dt - (v + v_next) / 2 * dt
+        least, v, u = min(least, gap), v_next, u_next
+    return least
+
+
+@pytest.mark.parametrize(
+    ("gap", "speed", "leader_speed", "leader_brake"),
+    [
+        (24.0, 23.5, 13.0, 0.0),  # a constant speed: the closing stopped at the follower's braking
+        (24.0, 23.5, 13.0, 1.7),  # slowing: the speeds are equal later and closer
+        (30.0, 20.0, 20.0, 6.0),  # braking harder than the follower: the least gap at the follower's stop
+        (10.0, 12.0, 18.0, 0.0),  # pulling away
+        (15.0, 20.0, 4.0, 4.0),  # the leader stops first
+    ],
+)
+def test_least_gap_is_the_closest_the_braking_follower_comes(gap, speed, leader_speed, leader_brake):
+    expected = _least_gap_stepped(gap, speed, 3.5, leader_speed, leader_brake)
+    assert least_gap(gap, speed, 3.5, leader_speed, leader_brake) == pytest.approx(expected, abs=1e-2)
+
+
+def test_a_lane_whose_car_ahead_slows_is_not_clear_where_at_a_constant_speed_it_would_be():
+    env, episode = _closed_loop_episode(8, "anomaly-208")
+    env.reset(seed=episode.env_seed, options={"config": episode.env_config()})
+    road, me = env.unwrapped.road, env.unwrapped.vehicle
+    ahead, threat = [v for v in road.vehicles if v is not me][:2]
+    road.vehicles = [me, ahead, threat]
+    left, right = (road.network.get_lane((*me.lane_index[:2], k)) for k in (0, 1))
+    s = left.local_coordinates(me.position)[0]
+    threat.position, threat.heading = right.position(s + 150.0, 0.0), right.heading_at(s + 150.0)  # far ahead
+    ahead.position, ahead.heading = left.position(s + 30.0, 0.0), left.heading_at(s + 30.0)  # a 25 m bumper gap
+    ahead.speed = me.speed - 10.0
+    ego, lane = ReactiveEgo(), (*me.lane_index[:2], 0)
+    ahead.action = {"steering": 0.0, "acceleration": 0.0}
+    assert ego.lane_clear(env.unwrapped, lane, threat, 1.5)  # 10^2 < 2 x 3.5 x 25
+    ahead.action = {"steering": 0.0, "acceleration": -2.0}
     assert not ego.lane_clear(env.unwrapped, lane, threat, 1.5)
 
 
