@@ -66,8 +66,9 @@ geometry:
    braking from it (:func:`clearing_time`; none brakes harder than the ego does): an ego passing
    a slower car drives on past it, one level with a car drops behind;
 4. behind (lengthwise clear, in the back): **let pass**: a threat closing in in the ego's lane
-   moves the ego away to a clear neighbour lane (as in rule 1), once per threat (one that follows
-   it there is not run from again); else normal driving, overtaking included.
+   moves the ego away to a clear neighbour lane (as in rule 1) where normal driving would not
+   brake for a leader (a tailgater may follow it there), once per threat (one that follows it
+   there is not run from again); else normal driving, overtaking included.
 """
 
 from __future__ import annotations
@@ -102,6 +103,9 @@ SPEED_GAIN = 0.75  # [1/s] and per m/s slower than the leader
 LATERAL_MARGIN = 1.0  # [m] a lane change away must gain at least this much lateral distance
 MIN_GAP = 2.0  # [m] the least bumper gap a reacting ego keeps to a threat lengthwise
 SETTLED = 0.5  # [m] a lane change is over once the ego is this close to its target lane's centre line
+#: [s] a move to a neighbour lane takes the ego's centre across the line in two policy steps at 5 Hz; until then
+#: neither its cruise control nor the new lane's cars behind it follow the other
+LANE_ENTRY = 0.4
 
 
 def in_lane(lane, position: np.ndarray) -> bool:
@@ -125,11 +129,17 @@ def clearing_time(distance: float, speed: float, acceleration: float) -> float:
     return (-speed + math.sqrt(speed**2 + 2 * acceleration * distance)) / acceleration
 
 
-def least_gap(gap: float, speed: float, brake: float, leader_speed: float, leader_brake: float) -> float:
-    """[m] the least bumper gap to a leader ``gap`` [m] ahead while the follower brakes at ``brake`` [m/s2] > 0 from
-    ``speed`` [m/s] and the leader slows at ``leader_brake`` [m/s2] >= 0 from ``leader_speed`` [m/s], each to a stop
-    at most. A leader at a constant speed, or not driving the lane's way, goes on at it: the follower brakes until the
-    speeds are equal."""
+def least_gap(
+    gap: float, speed: float, brake: float, leader_speed: float, leader_brake: float, latency: float = 0.0
+) -> float:
+    """[m] the least bumper gap to a leader ``gap`` [m] ahead while the follower, at ``speed`` [m/s], holds it for
+    ``latency`` [s] and then brakes at ``brake`` [m/s2] > 0, and the leader slows at ``leader_brake`` [m/s2] >= 0
+    from ``leader_speed`` [m/s], each to a stop at most. A leader at a constant speed, or not driving the lane's
+    way, goes on at it: the follower brakes until the speeds are equal."""
+    if latency > 0:  # the gap is concave in time while the follower holds its speed: least at an end
+        later = gap + _braked(leader_speed, leader_brake, latency) - speed * latency
+        slowed = max(leader_speed - leader_brake * latency, 0.0) if leader_speed > 0 else leader_speed
+        return min(gap, least_gap(later, speed, brake, slowed, leader_brake))
     closing = speed - leader_speed
     if leader_brake <= 0 or leader_speed <= 0:
         return gap - closing**2 / (2 * brake) if closing > 0 else gap
@@ -143,8 +153,11 @@ def least_gap(gap: float, speed: float, brake: float, leader_speed: float, leade
 
 
 def _braked(speed: float, brake: float, t: float) -> float:
-    """[m] covered in ``t`` [s] braking at ``brake`` [m/s2] > 0 from ``speed`` [m/s], standing once stopped."""
-    t = min(t, max(speed, 0.0) / brake)
+    """[m] covered in ``t`` [s] braking at ``brake`` [m/s2] >= 0 from ``speed`` [m/s], standing once stopped (a
+    speed <= 0 or no braking: covered at that speed)."""
+    if brake <= 0 or speed <= 0:
+        return speed * t
+    t = min(t, speed / brake)
     return speed * t - brake * t**2 / 2
 
 
@@ -487,14 +500,22 @@ class ReactiveEgo(PassiveEgo):
         return self.command(env, accelerate if ahead < behind else brake)
 
     def let_pass(self, env, threat, rel: Relative) -> np.ndarray:
-        """Rule 4: make way for a threat behind: out of its way, once, if it closes in in the ego's lane; else normal
-        driving, overtaking included (a tailgater is no reason to stay behind a slow leader)."""
+        """Rule 4: make way for a threat behind: out of its way, once, if it closes in in the ego's lane, to a lane
+        where normal driving would not brake (braking in front of a car that may follow is what it must not do);
+        else normal driving, overtaking included (a tailgater is no reason to stay behind a slow leader)."""
         if rel.side_gap < 0 and rel.closing > 0 and threat.vid not in self._made_way and not self.changing_lane(env):
             away = self.away_lane(env, threat, self.horizon)
-            if away is not None:
+            if away is not None and self.unhindered(env, away):
                 self._made_way.add(threat.vid)
                 return self.drive_on(env, away)
         return self.cruise(env)
+
+    def unhindered(self, env, lane_index: tuple) -> bool:
+        """Whether normal driving's constant-time-gap term would not brake for the leader in ``lane_index``."""
+        ego = env.vehicle
+        lane = env.road.network.get_lane(lane_index)
+        ahead = leader(env.road, ego, lane)
+        return ahead is None or self.follow(ego.speed, ahead[1], _along(lane, ahead[0])[1], self.time_headway) >= 0
 
     def away_lane(self, env, threat, t: float) -> tuple | None:
         """The clear neighbour lane furthest sideways from where ``threat`` will be in ``t`` [s], if it gains at least
@@ -527,10 +548,12 @@ class ReactiveEgo(PassiveEgo):
                 continue
             s, v_s = _along(lane, v)
             gap = abs(s - s_ego) - (ego.LENGTH + v.LENGTH) / 2
-            if s < s_ego:  # it brakes for the ego
-                least = least_gap(gap, v_s, self.comfort_brake, v_ego, 0.0)
-            else:  # the ego brakes for it, and it goes on slowing as it does now
-                least = least_gap(gap, v_ego, self.comfort_brake, v_s, max(-v.action["acceleration"], 0.0))
+            # whoever follows brakes once the ego is in the lane; a car ahead goes on slowing as it does now
+            if s < s_ego:
+                least = least_gap(gap, v_s, self.comfort_brake, v_ego, 0.0, LANE_ENTRY)
+            else:
+                slowing = max(-v.action["acceleration"], 0.0)
+                least = least_gap(gap, v_ego, self.comfort_brake, v_s, slowing, LANE_ENTRY)
             if gap < self.lane_change_gap or least < 0:
                 return False
         return True

@@ -179,11 +179,20 @@ def test_an_ego_warned_about_a_tailgater_still_overtakes_the_slowing_car_ahead()
 def test_an_ego_making_way_for_a_tailgater_never_moves_in_behind_a_slowing_car_it_cannot_stop_for():
     """Seed 9 at 40 episodes per class, tailgating warned 4.5 s after onset: the lane by the divider holds a car
     about 30 m ahead, closing at 10.5 m/s and slowing from 15 to 10 m/s; at a constant speed braking at 3.5 m/s2
-    would stop the closing in time, with the car slowing it does not."""
+    would stop the closing in time, with the car slowing, and the ego braking only once in the lane, it does not."""
     env, episode = _closed_loop_episode(9, "anomaly-186", per_class=40)
     assert episode.behaviour == "tailgating"
     assert not drive(env, ReactiveEgo(), episode, Unwarned()).crashed
     assert not drive(env, ReactiveEgo(), episode, _LateOracle(4.5)).crashed
+
+
+def test_an_ego_makes_way_for_a_tailgater_only_into_a_lane_where_it_need_not_brake():
+    """Seed 9 at 40 episodes per class, tailgating warned 3 s after onset: the lane by the divider holds a car at 11
+    m/s some 45 m ahead; moving there, the ego brakes for it and the tailgater, following it, runs into it."""
+    env, episode = _closed_loop_episode(9, "anomaly-193", per_class=40)
+    assert episode.behaviour == "tailgating"
+    assert not drive(env, ReactiveEgo(), episode, Unwarned()).crashed
+    assert not drive(env, ReactiveEgo(), episode, _LateOracle(3.0)).crashed
 
 
 def test_an_ego_keeps_holding_back_from_a_spreading_car_left_astride_the_line_when_its_warning_ends():
@@ -241,17 +250,19 @@ def test_a_car_straddling_a_line_is_in_both_lanes_and_fast_traffic_behind_leaves
     assert not ego.lane_clear(env.unwrapped, lane, threat, 1.5)
 
 
-def _least_gap_stepped(gap, speed, brake, leader_speed, leader_brake, dt=1e-4):
+def _least_gap_stepped(gap, speed, brake, leader_speed, leader_brake, latency, dt=1e-4):
     """``least_gap`` by stepping both cars until the follower stops (the leader stopping too if it slows)."""
-    least, v, u = gap, speed, leader_speed
+    least, v, u, t = gap, speed, leader_speed, 0.0
     while v > 0:
-        v_next = max(v - brake * dt, 0.0)
+        t += dt
+        v_next = max(v - brake * dt, 0.0) if t > latency else v
         u_next = max(u - leader_brake * dt, 0.0) if leader_brake > 0 else u
         gap += (u + u_next) / 2 * dt - (v + v_next) / 2 * dt
         least, v, u = min(least, gap), v_next, u_next
     return least
 
 
+@pytest.mark.parametrize("latency", [0.0, 0.4])
 @pytest.mark.parametrize(
     ("gap", "speed", "leader_speed", "leader_brake"),
     [
@@ -260,11 +271,12 @@ def _least_gap_stepped(gap, speed, brake, leader_speed, leader_brake, dt=1e-4):
         (30.0, 20.0, 20.0, 6.0),  # braking harder than the follower: the least gap at the follower's stop
         (10.0, 12.0, 18.0, 0.0),  # pulling away
         (15.0, 20.0, 4.0, 4.0),  # the leader stops first
+        (20.0, 15.0, 1.0, 5.0),  # the leader stops within the latency
     ],
 )
-def test_least_gap_is_the_closest_the_braking_follower_comes(gap, speed, leader_speed, leader_brake):
-    expected = _least_gap_stepped(gap, speed, 3.5, leader_speed, leader_brake)
-    assert least_gap(gap, speed, 3.5, leader_speed, leader_brake) == pytest.approx(expected, abs=1e-2)
+def test_least_gap_is_the_closest_the_braking_follower_comes(gap, speed, leader_speed, leader_brake, latency):
+    expected = _least_gap_stepped(gap, speed, 3.5, leader_speed, leader_brake, latency)
+    assert least_gap(gap, speed, 3.5, leader_speed, leader_brake, latency) == pytest.approx(expected, abs=1e-2)
 
 
 def test_a_lane_whose_car_ahead_slows_is_not_clear_where_at_a_constant_speed_it_would_be():
@@ -277,10 +289,10 @@ def test_a_lane_whose_car_ahead_slows_is_not_clear_where_at_a_constant_speed_it_
     s = left.local_coordinates(me.position)[0]
     threat.position, threat.heading = right.position(s + 150.0, 0.0), right.heading_at(s + 150.0)  # far ahead
     ahead.position, ahead.heading = left.position(s + 30.0, 0.0), left.heading_at(s + 30.0)  # a 25 m bumper gap
-    ahead.speed = me.speed - 10.0
+    ahead.speed = me.speed - 8.0
     ego, lane = ReactiveEgo(), (*me.lane_index[:2], 0)
     ahead.action = {"steering": 0.0, "acceleration": 0.0}
-    assert ego.lane_clear(env.unwrapped, lane, threat, 1.5)  # 10^2 < 2 x 3.5 x 25
+    assert ego.lane_clear(env.unwrapped, lane, threat, 1.5)  # 25 - 8 x 0.4 > 8^2 / (2 x 3.5)
     ahead.action = {"steering": 0.0, "acceleration": -2.0}
     assert not ego.lane_clear(env.unwrapped, lane, threat, 1.5)
 
