@@ -227,7 +227,9 @@ def test_a_held_threat_is_let_go_after_the_hold():
     assert ego.act(env)[0] == calm  # 1.2 s after its warning: let go
 
 
-def test_a_car_straddling_a_line_is_in_both_lanes_and_fast_traffic_behind_leaves_a_lane_unclear():
+def _three_car_road():
+    """A road of seed 8's episode 208 cut down to the ego, one other car and a threat far ahead in the right lane:
+    ``(env, ego, other, threat, left lane, right lane, the ego's s [m] along the left lane)``."""
     env, episode = _closed_loop_episode(8, "anomaly-208")
     env.reset(seed=episode.env_seed, options={"config": episode.env_config()})
     road, me = env.unwrapped.road, env.unwrapped.vehicle
@@ -235,10 +237,15 @@ def test_a_car_straddling_a_line_is_in_both_lanes_and_fast_traffic_behind_leaves
     road.vehicles = [me, other, threat]
     left, right = (road.network.get_lane((*me.lane_index[:2], k)) for k in (0, 1))
     s = left.local_coordinates(me.position)[0]
+    threat.position, threat.heading = right.position(s + 150.0, 0.0), right.heading_at(s + 150.0)
+    return env, me, other, threat, left, right, s
+
+
+def test_a_car_straddling_a_line_is_in_both_lanes_and_fast_traffic_behind_leaves_a_lane_unclear():
+    env, me, other, threat, left, right, s = _three_car_road()
     other.position = (left.position(s + 60.0, 0.0) + right.position(s + 60.0, 0.0)) / 2  # on the line between them
     assert overlaps_lane(left, other) and overlaps_lane(right, other)
     assert not (in_lane(left, other.position) and in_lane(right, other.position))
-    threat.position, threat.heading = right.position(s + 150.0, 0.0), right.heading_at(s + 150.0)  # far ahead
     ego, lane = ReactiveEgo(), (*me.lane_index[:2], 0)
     other.position = left.position(s - 30.0, 0.0)  # in the lane, a 25 m bumper gap behind the ego
     other.speed = me.speed + 20.0
@@ -280,14 +287,7 @@ def test_least_gap_is_the_closest_the_braking_follower_comes(gap, speed, leader_
 
 
 def test_a_lane_whose_car_ahead_slows_is_not_clear_where_at_a_constant_speed_it_would_be():
-    env, episode = _closed_loop_episode(8, "anomaly-208")
-    env.reset(seed=episode.env_seed, options={"config": episode.env_config()})
-    road, me = env.unwrapped.road, env.unwrapped.vehicle
-    ahead, threat = [v for v in road.vehicles if v is not me][:2]
-    road.vehicles = [me, ahead, threat]
-    left, right = (road.network.get_lane((*me.lane_index[:2], k)) for k in (0, 1))
-    s = left.local_coordinates(me.position)[0]
-    threat.position, threat.heading = right.position(s + 150.0, 0.0), right.heading_at(s + 150.0)  # far ahead
+    env, me, ahead, threat, left, _, s = _three_car_road()
     ahead.position, ahead.heading = left.position(s + 30.0, 0.0), left.heading_at(s + 30.0)  # a 25 m bumper gap
     ahead.speed = me.speed - 8.0
     ego, lane = ReactiveEgo(), (*me.lane_index[:2], 0)
