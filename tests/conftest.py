@@ -3,9 +3,10 @@ interrupted fit."""
 
 from __future__ import annotations
 
-from saber_sim.util.portable import pin_numpy_kernels
+from saber_sim.util.portable import pin_numpy_kernels, pin_torch_kernels
 
 pin_numpy_kernels()  # the suite is an entry point: numpy's AVX-512 kernels off before numpy loads
+pin_torch_kernels()  # and torch's before its first kernel
 
 import pytest  # noqa: E402
 

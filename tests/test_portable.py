@@ -1,6 +1,6 @@
 """One dataset per seed on every CPU: the entry points turn numpy's AVX-512 kernels off before numpy loads,
 the kernels below AVX-512 give the same dataset, and a process whose numpy runs AVX-512 kernels is
-refused before it simulates anything."""
+refused before it simulates anything; and torch is held to its AVX2 kernels where the CPU has AVX-512."""
 
 from __future__ import annotations
 
@@ -17,9 +17,12 @@ from saber_sim.util import portable
 from saber_sim.util.errors import UserError
 from saber_sim.util.portable import (
     NUMPY_FEATURES_VARIABLE,
+    TORCH_CAPABILITY_VARIABLE,
     avx512_targets,
+    cpu_flags,
     is_avx512_target,
     portable_numpy_environment,
+    portable_torch_environment,
 )
 
 PROBE = (
@@ -108,3 +111,38 @@ def test_generation_refuses_a_numpy_running_avx512_kernels_and_writes_nothing(tm
         generate(small_preset, seed=0, out=tmp_path / "data", progress=False)
     assert "\n" not in str(err.value) and NUMPY_FEATURES_VARIABLE in str(err.value)
     assert not (tmp_path / "data").exists()
+
+
+AVX2_FLAGS = frozenset({"sse4_2", "avx", "avx2", "fma"})
+AVX512_FLAGS = AVX2_FLAGS | {"avx512f", "avx512vl", "avx512bw", "avx512dq", "avx512cd"}
+
+
+def test_torch_is_held_to_avx2_only_where_it_would_run_avx512_and_a_users_own_choice_is_kept():
+    assert portable_torch_environment({}, AVX512_FLAGS) == {TORCH_CAPABILITY_VARIABLE: "avx2"}
+    assert portable_torch_environment({}, AVX2_FLAGS) == {}  # torch runs AVX2 there anyway
+    assert portable_torch_environment({}, AVX512_FLAGS - {"avx512vl"}) == {}  # torch's AVX-512 needs VL too
+    assert portable_torch_environment({}, frozenset()) == {}  # flags unknown (no /proc/cpuinfo): nothing assumed
+    chosen = {TORCH_CAPABILITY_VARIABLE: "default"}
+    assert portable_torch_environment(chosen, AVX512_FLAGS) == chosen  # the user's choice, passed on as it is
+
+
+def test_cpu_flags_are_read_from_the_cpuinfo_flags_line(tmp_path):
+    info = tmp_path / "cpuinfo"
+    info.write_text("processor\t: 0\nmodel name\t: Some CPU\nflags\t\t: fpu sse2 avx2 fma\n\nprocessor\t: 1\n")
+    assert cpu_flags(str(info)) == {"fpu", "sse2", "avx2", "fma"}
+    assert cpu_flags(str(tmp_path / "absent")) == frozenset()
+
+
+def _torch_capability(first: str) -> str:
+    """torch's kernel level in a fresh interpreter after ``first``, with no capability set from outside."""
+    env = {k: v for k, v in os.environ.items() if k != TORCH_CAPABILITY_VARIABLE}
+    script = f"{first}\nimport torch\ntorch.ones(3).sum()\nprint(torch.backends.cpu.get_cpu_capability())"
+    return subprocess.run(
+        [sys.executable, "-c", script], env=env, capture_output=True, text=True, check=True
+    ).stdout.strip()
+
+
+def test_importing_the_command_line_first_holds_torch_to_avx2_where_it_would_run_avx512():
+    unpinned, pinned = _torch_capability("pass"), _torch_capability("import saber_sim.cli")
+    assert pinned == ("AVX2" if unpinned == "AVX512" else unpinned)
+    assert (unpinned == "AVX512") == bool(portable_torch_environment({}))  # the flags read as torch reads them

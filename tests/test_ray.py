@@ -19,7 +19,12 @@ import ray
 from saber_sim.cli import main
 from saber_sim.data.generator import generate
 from saber_sim.util.backends import Backend, init_ray, run_tasks
-from saber_sim.util.portable import NUMPY_FEATURES_VARIABLE, active_avx512_kernels, avx512_targets
+from saber_sim.util.portable import (
+    NUMPY_FEATURES_VARIABLE,
+    TORCH_CAPABILITY_VARIABLE,
+    active_avx512_kernels,
+    avx512_targets,
+)
 
 pytestmark = pytest.mark.slow  # a Ray instance per module: run in CI (-m slow), not in the everyday suite
 
@@ -46,14 +51,26 @@ def test_ray_workers_run_numpy_without_avx512_kernels(local_ray):
     assert set(avx512_targets()) <= set(seen[0].split()) and seen[1] == []
 
 
+def test_ray_workers_run_torch_without_avx512_kernels(local_ray):
+    def capability() -> str:
+        import torch
+
+        torch.ones(3).sum()
+        return torch.backends.cpu.get_cpu_capability()
+
+    assert ray.get(ray.remote(capability).remote()) != "AVX512"
+
+
 def test_ray_gets_the_kernel_setting_beside_a_callers_own_runtime_env(monkeypatch):
     calls = []
     monkeypatch.setattr(ray, "init", lambda **kwargs: calls.append(kwargs))
     monkeypatch.setenv(NUMPY_FEATURES_VARIABLE, "AVX2")
+    monkeypatch.setenv(TORCH_CAPABILITY_VARIABLE, "default")
     init_ray(address="ray://head:10001", runtime_env={"env_vars": {"TZ": "UTC"}, "working_dir": "."})
     runtime_env = calls[0]["runtime_env"]
     assert runtime_env["working_dir"] == "." and runtime_env["env_vars"]["TZ"] == "UTC"
     assert runtime_env["env_vars"][NUMPY_FEATURES_VARIABLE].split() == ["AVX2", *avx512_targets()]
+    assert runtime_env["env_vars"][TORCH_CAPABILITY_VARIABLE] == "default"  # the caller's torch setting passed on
 
 
 def test_ray_output_is_byte_identical_to_serial(tmp_path, local_ray, small_preset):

@@ -18,9 +18,10 @@ Conventions shared by every subcommand:
 
 from __future__ import annotations
 
-from saber_sim.util.portable import pin_numpy_kernels
+from saber_sim.util.portable import pin_numpy_kernels, pin_torch_kernels
 
 pin_numpy_kernels()  # the entry point, before anything loads numpy: one dataset per seed on every CPU
+pin_torch_kernels()  # and before torch runs a kernel: one model per seed and config on every CPU
 
 import argparse  # noqa: E402
 import os  # noqa: E402

@@ -42,7 +42,7 @@ from typing import Any
 
 from saber_sim.util.errors import UserError
 from saber_sim.util.limits import check_workers
-from saber_sim.util.portable import portable_numpy_environment
+from saber_sim.util.portable import portable_numpy_environment, portable_torch_environment
 
 BACKENDS = ("processes", "ray")
 RAY_MISSING = "the ray backend needs Ray, an optional extra: pip install 'saber-sim[ray]'"
@@ -304,15 +304,16 @@ def init_ray(address: str | None = None, num_cpus: int | None = None, **kwargs: 
 
     A local instance runs its workers at the niceness of this process: Ray's default (15) lets any
     other process on the machine preempt them, which slowed local runs on 2 cores by 5-12 %
-    (docs/results.md, Scale). Its workers start with numpy's AVX-512 kernels off
+    (docs/results.md, Scale). Its workers start with numpy's and torch's AVX-512 kernels off
     (:mod:`saber_sim.util.portable`), added to any ``runtime_env`` given.
     """
     ray = _import_ray()
     local = {"_system_config": {"worker_niceness": 0}} if address is None else {}
-    # workers import numpy before any task runs: its kernels are pinned through their environment
+    # workers import numpy before any task runs: the kernels are pinned through their environment
     runtime_env = dict(kwargs.pop("runtime_env", None) or {})
     env_vars = dict(runtime_env.get("env_vars", {}))
-    runtime_env["env_vars"] = {**env_vars, **portable_numpy_environment({**os.environ, **env_vars})}
+    environ = {**os.environ, **env_vars}
+    runtime_env["env_vars"] = {**env_vars, **portable_numpy_environment(environ), **portable_torch_environment(environ)}
     where = "start a local Ray instance" if address is None else f"join the Ray cluster at {address}"
     try:
         with _deadline(RAY_INIT_TIMEOUT_S, f"could not {where} within {RAY_INIT_TIMEOUT_S:g} s; check --address"):

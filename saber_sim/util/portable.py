@@ -1,4 +1,5 @@
-"""One dataset per seed on every x86-64 machine: numpy's AVX-512 kernels stay off in the simulation.
+"""One dataset per seed, and one model per seed and config, on every x86-64 machine: numpy's AVX-512 kernels stay
+off in the simulation, and torch's in training and scoring.
 
 Where the CPU has AVX-512, numpy computes float64 ``sin``, ``cos``, ``tan``, ``arctan``, ``exp``,
 ``log``, ``power`` and others with its own AVX-512 (SVML) kernels; elsewhere with the C library's.
@@ -13,7 +14,13 @@ sets it while numpy is not yet loaded (the entry points call it first: the ``sab
 ``train.py``, ``evaluate.py``, the benchmarks and the test suite; importing the library changes
 no environment variable), and
 :func:`require_portable_numpy` refuses to simulate a dataset in a process whose numpy was loaded
-with AVX-512 kernels on. This module imports nothing outside the standard library.
+with AVX-512 kernels on.
+
+torch picks its own kernels by the CPU as well, and its AVX-512 ones round otherwise than its AVX2
+ones: forty epochs trained on an AVX-512 CPU end in other weights than on an AVX2 one. torch reads
+``ATEN_CPU_CAPABILITY`` at its first kernel, so :func:`pin_torch_kernels`, called by the same entry
+points, holds it to AVX2 where the CPU has AVX-512 (a value the user set is kept). This module
+imports nothing outside the standard library.
 """
 
 from __future__ import annotations
@@ -25,6 +32,10 @@ from importlib import metadata
 from saber_sim.util.errors import UserError
 
 NUMPY_FEATURES_VARIABLE = "NPY_DISABLE_CPU_FEATURES"
+TORCH_CAPABILITY_VARIABLE = "ATEN_CPU_CAPABILITY"
+#: the CPU flags (``/proc/cpuinfo``) of torch's AVX-512 kernels, and of the AVX2 ones it is held to
+TORCH_AVX512_FLAGS = frozenset({"avx512f", "avx512vl", "avx512bw", "avx512dq", "fma"})
+TORCH_AVX2_FLAGS = frozenset({"avx2", "fma"})
 #: numpy's AVX-512 dispatch targets, by the names numpy >= 2.4 uses and by those of earlier releases
 #: (numpy warns about a name it does not dispatch on, so each release gets its own)
 AVX512_TARGETS_V24 = ("X86_V4", "AVX512_ICL", "AVX512_SPR")
@@ -84,3 +95,34 @@ def require_portable_numpy() -> None:
             "saber_sim.util.portable.pin_numpy_kernels() before numpy is imported (the saber-sim command does), or "
             f"start Python with {NUMPY_FEATURES_VARIABLE}='{value}'"
         )
+
+
+def cpu_flags(cpuinfo: str = "/proc/cpuinfo") -> frozenset[str]:
+    """The CPU's feature flags as Linux lists them (empty where there is no such file)."""
+    try:
+        with open(cpuinfo, encoding="ascii", errors="replace") as f:
+            for line in f:
+                if line.startswith("flags"):
+                    return frozenset(line.partition(":")[2].split())
+    except OSError:
+        pass
+    return frozenset()
+
+
+def portable_torch_environment(
+    environ: dict[str, str] | None = None, flags: frozenset[str] | None = None
+) -> dict[str, str]:
+    """``{ATEN_CPU_CAPABILITY: ...}``: the variable as ``environ`` (default: this process's) has it, else ``"avx2"``
+    where the CPU (``flags``, default this machine's) would run torch's AVX-512 kernels; else ``{}``. Give it to
+    processes started elsewhere (Ray workers) before they run torch."""
+    environ = os.environ if environ is None else environ
+    if TORCH_CAPABILITY_VARIABLE in environ:
+        return {TORCH_CAPABILITY_VARIABLE: environ[TORCH_CAPABILITY_VARIABLE]}
+    flags = cpu_flags() if flags is None else flags
+    return {TORCH_CAPABILITY_VARIABLE: "avx2"} if TORCH_AVX512_FLAGS | TORCH_AVX2_FLAGS <= flags else {}
+
+
+def pin_torch_kernels() -> None:
+    """Hold torch to its AVX2 kernels for this process and its children where the CPU has AVX-512 (before torch
+    runs its first kernel; a capability the user set is kept)."""
+    os.environ.update(portable_torch_environment())
