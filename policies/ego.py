@@ -38,8 +38,9 @@ the lane, with the full authority of :data:`ACCELERATION_RANGE` and no overtakin
 to must be *clear* (:meth:`ReactiveEgo.lane_clear`), a stricter test than normal driving's free
 lane: no body overlapping the lane at a bumper gap below ``lane_change_gap`` [m] (a car straddling
 the line counts in both lanes), no vehicle in it closing in on the ego, from behind or ahead, so
-fast that braking at ``comfort_brake`` would not stop the closing before the bodies meet (a car
-ahead going on slowing as it slows now, to a stop at most: :func:`least_gap`), and the
+fast that braking at ``comfort_brake`` would not stop the closing before the bodies meet (the
+follower braking only from ``LANE_ENTRY`` [s] on, when the ego's centre is across the line, and a
+car ahead going on slowing as it slows now, to a stop at most: :func:`least_gap`), and the
 threat's body reaching into it neither in ``horizon`` nor when the ego draws level with it. The vehicle is
 a *threat* when its body, projected at its lateral closing speed for ``horizon`` [s], comes within
 ``reach`` [m] of the ego's sideways (:func:`relative`); a warned vehicle that is no threat leaves
