@@ -33,9 +33,8 @@ from saber_sim.util.errors import UserError
 
 NUMPY_FEATURES_VARIABLE = "NPY_DISABLE_CPU_FEATURES"
 TORCH_CAPABILITY_VARIABLE = "ATEN_CPU_CAPABILITY"
-#: the CPU flags (``/proc/cpuinfo``) of torch's AVX-512 kernels, and of the AVX2 ones it is held to
-TORCH_AVX512_FLAGS = frozenset({"avx512f", "avx512vl", "avx512bw", "avx512dq", "fma"})
-TORCH_AVX2_FLAGS = frozenset({"avx2", "fma"})
+#: the CPU flags (``/proc/cpuinfo``) under which torch runs its AVX-512 kernels and can be held to its AVX2 ones
+TORCH_AVX512_FLAGS = frozenset({"avx512f", "avx512vl", "avx512bw", "avx512dq", "avx2", "fma"})
 #: numpy's AVX-512 dispatch targets, by the names numpy >= 2.4 uses and by those of earlier releases
 #: (numpy warns about a name it does not dispatch on, so each release gets its own)
 AVX512_TARGETS_V24 = ("X86_V4", "AVX512_ICL", "AVX512_SPR")
@@ -119,7 +118,7 @@ def portable_torch_environment(
     if TORCH_CAPABILITY_VARIABLE in environ:
         return {TORCH_CAPABILITY_VARIABLE: environ[TORCH_CAPABILITY_VARIABLE]}
     flags = cpu_flags() if flags is None else flags
-    return {TORCH_CAPABILITY_VARIABLE: "avx2"} if TORCH_AVX512_FLAGS | TORCH_AVX2_FLAGS <= flags else {}
+    return {TORCH_CAPABILITY_VARIABLE: "avx2"} if TORCH_AVX512_FLAGS <= flags else {}
 
 
 def pin_torch_kernels() -> None:
